@@ -1,0 +1,78 @@
+"""Device interfaces: what controllers and experiments see of the hardware.
+
+Nothing here is CAN-specific. A driver implements one of these over its wire;
+controllers, the safety supervisor and the experiment engine use only these.
+Units are SI (m, m/s, N, N·m, s).
+
+The cyclic contract, as in ros2_control's hardware components: after each
+SYNC the loop calls ``read()`` on every device (decode what arrived this
+cycle), the controllers compute, then ``write()`` sends the staged commands.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, runtime_checkable
+
+import numpy as np
+
+
+class DeviceError(RuntimeError):
+    """A device refused, timed out or reported a fault; the message says which and why."""
+
+
+@dataclass
+class DeviceEvent:
+    """Something a device reports upward (fault, EMCY, heartbeat loss, saturation...)."""
+
+    device: str
+    kind: str  # "emcy", "fault", "heartbeat_lost", "saturation", "ack_missing", "frame_gap", "state"
+    message: str
+    time: float
+    data: dict = field(default_factory=dict)
+    critical: bool = True  # a critical event makes the safety supervisor stop the rig
+
+
+EventSink = Callable[[DeviceEvent], None]
+
+
+@runtime_checkable
+class Axis(Protocol):
+    """One position-controlled axis (cyclic synchronous position)."""
+
+    name: str
+
+    def enable(self) -> None: ...          # to operation enabled, every transition verified
+    def disable(self) -> None: ...         # to switch on disabled
+    def quick_stop(self) -> None: ...      # quick stop now (also sent from the safety path)
+    def fault_reset(self) -> None: ...
+    def set_target(self, position: float) -> None: ...  # staged, sent by write()
+    def read(self) -> None: ...
+    def write(self) -> None: ...
+    @property
+    def position(self) -> float: ...       # m, last sampled
+    @property
+    def velocity(self) -> float: ...       # m/s
+    @property
+    def state(self) -> str: ...            # CiA 402 state name
+    @property
+    def enabled(self) -> bool: ...
+    @property
+    def fresh(self) -> bool: ...           # a new sample arrived since the last SYNC
+
+
+@runtime_checkable
+class ForceSensor(Protocol):
+    """A force/torque sensor."""
+
+    name: str
+
+    def start(self) -> None: ...           # configure and start synchronous output
+    def zero(self) -> None: ...            # zero offsets
+    def read(self) -> None: ...
+    @property
+    def wrench(self) -> np.ndarray: ...    # [Fx, Fy, Fz, Mx, My, Mz] in N and N·m
+    @property
+    def saturated(self) -> bool: ...
+    @property
+    def fresh(self) -> bool: ...

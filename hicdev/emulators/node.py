@@ -1,0 +1,183 @@
+"""Emulated CAN nodes and the hosts that put them on a bus.
+
+An emulated node is the far end of the wire: it receives ``can.Message``
+frames and answers with frames, exactly as the real device would. It knows
+nothing about who hosts it. Two hosts:
+
+- :class:`LockstepHost` on a lockstep hub endpoint: every frame is handled on
+  the sender's thread, and simulated time advances one period per SYNC;
+- :class:`ThreadedHost` on any python-can bus: a thread receives frames and
+  ticks the nodes on the wall clock (real time, other processes, socketcan).
+
+Both call the same node methods, so the bytes on the wire are the same.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable, Protocol
+
+import can
+
+SYNC_ID = 0x080
+
+
+class Node(Protocol):
+    def attach(self, send: Callable[[int, bytes], None]) -> None: ...
+    def handle(self, msg: can.Message) -> None: ...
+    def tick(self, now: float) -> None: ...
+
+
+class EmulatedNode:
+    """Base of an emulated device: ``self.send(arb_id, data)`` puts a frame on the wire."""
+
+    def attach(self, send: Callable[[int, bytes], None]) -> None:
+        self.send = send
+
+    def send(self, arb_id: int, data: bytes = b"") -> None:  # replaced by attach()
+        raise RuntimeError(f"{type(self).__name__} is not attached to a bus")
+
+    def handle(self, msg: can.Message) -> None:
+        """One received frame (SYNC included)."""
+
+    def tick(self, now: float) -> None:
+        """Time has moved to ``now`` seconds (heartbeats, timers)."""
+
+
+class Simulation(Protocol):
+    """What a host steps on each SYNC (a rig's physics and its nodes)."""
+
+    nodes: list
+    def on_sync(self) -> None: ...  # advance one period, sample, publish
+    def time(self) -> float: ...
+
+
+def _sender(bus: can.BusABC) -> Callable[[int, bytes], None]:
+    Message = can.Message
+
+    def send(arb_id: int, data: bytes = b"") -> None:
+        bus.send(Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+
+    return send
+
+
+class _Host:
+    def __init__(self, bus: can.BusABC, sim):
+        self.bus = bus
+        self.sim = sim
+        send = _sender(bus)
+        for node in sim.nodes:
+            node.attach(send)
+
+    def _handle(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        if msg.arbitration_id == SYNC_ID and msg.dlc <= 1:
+            self.sim.on_sync()
+        else:
+            for node in self.sim.nodes:
+                node.handle(msg)
+
+
+class LockstepHost(_Host):
+    """Nodes on a hub endpoint: frames handled synchronously, time = simulated time."""
+
+    def __init__(self, bus, sim):
+        super().__init__(bus, sim)
+        bus.set_handler(self._handle)
+
+    def _handle(self, msg: can.Message) -> None:
+        super()._handle(msg)
+        if msg.arbitration_id == SYNC_ID:
+            now = self.sim.time()
+            for node in self.sim.nodes:
+                node.tick(now)
+
+    def close(self) -> None:
+        self.bus.set_handler(None)
+        self.bus.shutdown()
+
+
+class ThreadedHost(_Host):
+    """Nodes served by a receive thread; timers on the wall clock, or on SYNCs when ``lockstep``."""
+
+    def __init__(self, bus, sim, lockstep: bool = False, tick_period: float = 0.001):
+        super().__init__(bus, sim)
+        self.lockstep = lockstep
+        self.tick_period = tick_period
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="hicdev-emulator", daemon=True)
+        self.error: BaseException | None = None
+
+    def start(self) -> "ThreadedHost":
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                msg = self.bus.recv(self.tick_period)
+                if msg is not None:
+                    self._handle(msg)
+                now = self.sim.time() if self.lockstep else time.monotonic() - t0
+                for node in self.sim.nodes:
+                    node.tick(now)
+        except BaseException as exc:  # reported to whoever joins the host
+            self.error = exc
+            raise
+
+    def close(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        self.bus.shutdown()
+
+    def serve_forever(self) -> None:
+        self._run()
+
+
+class SyncedNode(EmulatedNode):
+    """A node that takes part in SYNC cycles; the simulation calls these in order."""
+
+    def sync_latch(self) -> None:
+        """SYNC arrived: apply the set-points received since the last one."""
+
+    def advance(self, dt: float) -> None:
+        """Run this node's own physics for ``dt`` seconds."""
+
+    def sync_publish(self) -> None:
+        """Send the synchronous frames sampled at this SYNC (TPDOs, sensor frames)."""
+
+
+class NodeGroup:
+    """The simplest simulation: independent nodes, one period per SYNC.
+
+    ``period`` is a callable so a drive's configured cycle period (0x1006) can
+    decide it. Rig assemblies subclass this and couple the nodes' physics in
+    :meth:`advance`.
+    """
+
+    def __init__(self, nodes: list, period: Callable[[], float] | float = 0.001):
+        self.nodes = list(nodes)
+        self._period = period if callable(period) else (lambda: period)
+        self.t = 0.0
+        self.cycles = 0
+
+    def time(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> None:
+        for node in self.nodes:
+            node.advance(dt)
+
+    def on_sync(self) -> None:
+        dt = self._period()
+        for node in self.nodes:
+            node.sync_latch()
+        self.advance(dt)
+        self.cycles += 1
+        self.t = self.cycles * dt
+        for node in self.nodes:
+            node.sync_publish()

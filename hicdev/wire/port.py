@@ -1,0 +1,105 @@
+"""The controller's side of a CAN bus: send, receive, dispatch by CAN ID, tap every frame.
+
+Drivers never touch a python-can bus directly: they share one :class:`CanPort`,
+subscribe to the IDs they care about and send through it. The port runs in the
+controller's thread; :meth:`poll` drains what has arrived and calls the
+subscribers. Every frame that passes (sent or received) goes to the taps, which
+is how a recording holds every frame on the bus with its direction.
+
+Two clocks: ``wall()`` (monotonic seconds) bounds how long a request may wait;
+``now()`` is control time, which the lockstep loop sets to simulated time, so
+supervision (heartbeats) runs on the same time as the emulated devices.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import can
+
+Handler = Callable[[can.Message], None]
+Tap = Callable[[float, int, bytes, bool], None]  # (time, arbitration id, data, received?)
+
+
+class CanPort:
+    def __init__(self, bus: can.BusABC, clock: Callable[[], float] | None = None):
+        self.bus = bus
+        self.now: Callable[[], float] = clock or time.monotonic
+        self.wall: Callable[[], float] = time.monotonic
+        self._subs: dict[int, list[Handler]] = {}
+        self._catch_all: list[Handler] = []
+        self.taps: list[Tap] = []
+        self._nowait = getattr(bus, "recv_nowait", None)
+
+    # -- subscriptions -------------------------------------------------
+    def subscribe(self, arb_id: int | None, handler: Handler) -> None:
+        """Call ``handler(msg)`` for every received frame with this ID (None: every frame)."""
+        if arb_id is None:
+            self._catch_all.append(handler)
+        else:
+            self._subs.setdefault(arb_id, []).append(handler)
+
+    def unsubscribe(self, arb_id: int | None, handler: Handler) -> None:
+        lst = self._catch_all if arb_id is None else self._subs.get(arb_id, [])
+        if handler in lst:
+            lst.remove(handler)
+
+    # -- sending -------------------------------------------------------
+    def send(self, arb_id: int, data: bytes | bytearray = b"") -> None:
+        msg = can.Message(arbitration_id=arb_id, data=data, is_extended_id=False)
+        t = self.now()
+        for tap in self.taps:
+            tap(t, arb_id, bytes(data), False)
+        try:
+            self.bus.send(msg)
+        except can.CanError as exc:
+            raise can.CanOperationError(f"send of 0x{arb_id:03X}#{bytes(data).hex().upper()} failed: {exc}") from exc
+
+    # -- receiving -----------------------------------------------------
+    def _dispatch(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        arb_id = msg.arbitration_id
+        if self.taps:
+            t = self.now()
+            data = bytes(msg.data)
+            for tap in self.taps:
+                tap(t, arb_id, data, True)
+        for handler in self._subs.get(arb_id, ()):
+            handler(msg)
+        for handler in self._catch_all:
+            handler(msg)
+
+    def poll(self, timeout: float = 0.0) -> int:
+        """Dispatch every frame that has arrived; wait up to ``timeout`` for the first one."""
+        n = 0
+        if self._nowait is not None:
+            nowait = self._nowait
+            msg = nowait()
+            if msg is None and timeout:
+                msg = self.bus.recv(timeout)
+            while msg is not None:
+                self._dispatch(msg)
+                n += 1
+                msg = nowait()
+            return n
+        msg = self.bus.recv(timeout)
+        while msg is not None:
+            self._dispatch(msg)
+            n += 1
+            msg = self.bus.recv(0.0)
+        return n
+
+    def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:
+        """Poll until ``done()`` is true or ``timeout`` wall seconds pass; returns done()."""
+        deadline = self.wall() + timeout
+        while not done():
+            left = deadline - self.wall()
+            if left <= 0:
+                return done()
+            self.poll(min(left, 0.005))
+        return True
+
+    def close(self) -> None:
+        self.bus.shutdown()
