@@ -57,6 +57,7 @@ class HubBus(can.BusABC):
         self.hub = get_hub(channel)
         self.hub.endpoints.append(self)
         super().__init__(channel=channel, **kwargs)
+        self.channel = channel
 
     def set_handler(self, handler: Callable[[can.Message], None] | None) -> None:
         """Receive frames by a direct call instead of the queue (emulator nodes)."""
