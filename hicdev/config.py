@@ -1,0 +1,188 @@
+"""Rig files: TOML that names the bus and the devices, validated before anything is touched.
+
+Every error names the file, the field and the reason, e.g.
+``rigs/lab.toml: axes.x1.node_id: Input should be less than or equal to 127``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from hicdev.wire.bus import BusError, parse_bus
+
+
+class ConfigError(ValueError):
+    """A rig or protocol file that cannot be used; the text names file, field and reason."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AxisConfig(_Strict):
+    node_id: int = Field(ge=1, le=127)
+    counts_per_m: float = Field(1e6, gt=0, description="encoder counts per metre (1 um encoder: 1e6)")
+    sign: Literal[1, -1] = 1
+    following_error_m: float = Field(0.01, gt=0, description="drive faults beyond this tracking error")
+    quick_stop_decel: float = Field(20.0, gt=0, description="m/s^2, quick stop ramp")
+
+
+class Jr3Config(_Strict):
+    node_id: int = Field(1, ge=1, le=127)
+    firmware: Literal["new", "old"] = "new"
+    cutoff_hz: float = Field(125.0, ge=0, le=500, description="firmware low-pass; 0 = unfiltered")
+    axis_map: tuple[int, int] = Field((0, 1), description="sensor force components along rig x1, x2")
+    axis_sign: tuple[Literal[1, -1], Literal[1, -1]] = (1, 1)
+
+
+class LimitsConfig(_Strict):
+    workspace: tuple[tuple[float, float], tuple[float, float]] = ((-0.20, 0.20), (-0.20, 0.20))
+    max_force: float = Field(150.0, gt=0, description="N; a measured force beyond this stops the rig")
+    max_velocity: float = Field(1.0, gt=0, description="m/s; a cart faster than this stops the rig")
+
+    @field_validator("workspace")
+    @classmethod
+    def _ordered(cls, v):
+        for lo, hi in v:
+            if not lo < hi:
+                raise ValueError(f"each workspace range must be [low, high] with low < high, got [{lo}, {hi}]")
+        return v
+
+
+class AdmittanceConfig(_Strict):
+    mass: tuple[float, float] = Field((5.0, 5.0), description="M_x,adm diagonal, kg (eq. 3.40)")
+    damping: tuple[float, float] = Field((20.0, 20.0), description="D_x,adm diagonal, N s/m")
+    handle_mass: tuple[float, float] = Field((0.3, 0.3), description="M_x,handle above the sensor, kg (eq. 4.12)")
+
+    @field_validator("mass")
+    @classmethod
+    def _positive(cls, v):
+        if min(v) <= 0:
+            raise ValueError("admittance masses must be positive")
+        return v
+
+
+class HandConfig(_Strict):
+    model: Literal["hand"] = "hand"
+    mass: float = Field(1.0, ge=0, description="kg; 0 makes the hand a pure force source")
+    grip_stiffness: float = Field(2000.0, gt=0)
+    grip_damping: float = Field(40.0, ge=0)
+    anchor_stiffness: float = Field(0.0, ge=0, description="N/m to the rest position; 0 = free hand")
+    anchor_damping: float = Field(0.0, ge=0)
+    push: tuple[float, float] = Field((0.0, 0.0), description="N applied by the hand along x1, x2")
+    push_start: float = Field(0.0, ge=0, description="s")
+    push_duration: float = Field(float("inf"), gt=0, description="s")
+
+
+class ArmConfig(_Strict):
+    model: Literal["arm"]
+    delay: float = Field(0.060, ge=0, description="delta_sim, s")
+    alpha_k: float = Field(16800.0, gt=0)
+    alpha_v: float = Field(12.5, ge=0)
+    noise_cutoff_hz: float = Field(2.0, gt=0)
+    handle_origin: tuple[float, float] = (0.0, 0.45)
+    seed_offset: int = 0
+    grip_stiffness: float = Field(4000.0, gt=0, description="N/m, hand to handle")
+    grip_damping: float = Field(40.0, ge=0, description="N s/m, hand to handle")
+    env_mass: float = Field(5.0, gt=0, description="kg, the handle the arm's internal model expects")
+    env_damping: float = Field(20.0, ge=0, description="N s/m, the handle the arm's internal model expects")
+    task: dict = Field(default_factory=lambda: {"task": "hold"})
+
+
+class EmulatorConfig(_Strict):
+    seed: int = 0
+    cart_mass: tuple[float, float] = Field((8.0, 3.0), description="kg; the lower axis carries the upper one")
+    viscous: tuple[float, float] = Field((5.0, 5.0), description="N s/m")
+    force_limit: tuple[float, float] = Field((300.0, 300.0), description="N, amplifier peak")
+    jr3_noise: float = Field(0.05, ge=0, description="N, std of sensor noise")
+    jr3_full_scales: tuple[int, int, int, int, int, int] = Field(
+        (200, 200, 400, 120, 120, 120), description="Fx, Fy, Fz in N; Mx, My, Mz in 0.1 N m")
+    participant: HandConfig | ArmConfig = Field(default_factory=HandConfig, discriminator="model")
+    ground_truth: bool = True
+
+
+class RigSection(_Strict):
+    name: str
+    kind: Literal["linear-axes"] = "linear-axes"
+    bus: str
+    emulated: bool = Field(False, description="start the emulators in this process on this bus")
+    period_us: int = Field(1000, ge=250, le=20000, description="control cycle (SYNC) period")
+    heartbeat_ms: int = Field(100, ge=10, le=10000)
+
+    @field_validator("bus")
+    @classmethod
+    def _bus(cls, v):
+        try:
+            parse_bus(v)
+        except BusError as exc:
+            raise ValueError(str(exc)) from None
+        return v
+
+
+class RigConfig(_Strict):
+    rig: RigSection
+    axes: dict[str, AxisConfig]
+    jr3: Jr3Config = Field(default_factory=Jr3Config)
+    limits: LimitsConfig = Field(default_factory=LimitsConfig)
+    admittance: AdmittanceConfig = Field(default_factory=AdmittanceConfig)
+    emulator: EmulatorConfig = Field(default_factory=EmulatorConfig)
+    source: str = Field("", exclude=True)
+    text: str = Field("", exclude=True)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if sorted(self.axes) != ["x1", "x2"]:
+            raise ValueError(f"axes must be exactly x1 and x2, got {sorted(self.axes)}")
+        ids = [a.node_id for a in self.axes.values()]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"axes share a node id: {ids}")
+        if self.jr3.node_id in ids:
+            raise ValueError(
+                f"jr3.node_id {self.jr3.node_id} is also a drive's node id: the JR3 IDs overlap CANopen "
+                "PDO/SDO/heartbeat IDs of the same node number, give it a number no CANopen node uses")
+        return self
+
+    @property
+    def period(self) -> float:
+        return self.rig.period_us * 1e-6
+
+    def with_bus(self, bus: str) -> "RigConfig":
+        try:
+            parse_bus(bus)
+        except BusError as exc:
+            raise ConfigError(f"--bus: {exc}") from None
+        return self.model_copy(update={"rig": self.rig.model_copy(update={"bus": bus})})
+
+
+def _format(path: str, exc: ValidationError) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in ("hand", "arm"))) or "(file)"
+        msg = err["msg"].removeprefix("Value error, ")
+        lines.append(f"{path}: {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    try:
+        cfg = RigConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format(source, exc)) from None
+    return cfg.model_copy(update={"source": source, "text": text})
+
+
+def load_rig(path: str | Path) -> RigConfig:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read rig file: {exc.strerror}") from None
+    return parse_rig(text, str(path))
