@@ -46,6 +46,7 @@ class Axis(Protocol):
     def disable(self) -> None: ...         # to switch on disabled
     def quick_stop(self) -> None: ...      # quick stop now (also sent from the safety path)
     def fault_reset(self) -> None: ...
+    def emergency_stop(self) -> None: ...  # quick stop then disable, sent at once, never blocks
     def set_target(self, position: float) -> None: ...  # staged, sent by write()
     def read(self) -> None: ...
     def write(self) -> None: ...
@@ -58,7 +59,9 @@ class Axis(Protocol):
     @property
     def enabled(self) -> bool: ...
     @property
-    def fresh(self) -> bool: ...           # a new sample arrived since the last SYNC
+    def fresh(self) -> bool: ...           # the last read() took a new sample
+    @property
+    def pending(self) -> bool: ...         # a new sample arrived that read() has not taken yet
 
 
 @runtime_checkable
@@ -75,4 +78,6 @@ class ForceSensor(Protocol):
     @property
     def saturated(self) -> bool: ...
     @property
-    def fresh(self) -> bool: ...
+    def fresh(self) -> bool: ...           # the last read() took a new, consistent sample
+    @property
+    def pending(self) -> bool: ...         # a new sample arrived that read() has not taken yet

@@ -344,6 +344,8 @@ class Jr3Sensor:
         """Both frames of a new sample have arrived and wait for :meth:`read`."""
         return self._f_new and self._m_new
 
+    pending = sample_pending  # the loop's name for "answered this cycle" (hicdev.devices)
+
     # -- events ------------------------------------------------------------
     def _emit(self, kind: str, message: str, critical: bool, data: dict) -> None:
         if self.events is not None:

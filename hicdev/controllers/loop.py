@@ -1,0 +1,208 @@
+"""The cyclic control loop and its two clocks.
+
+One cycle: send SYNC; wait until every synchronous device has answered; read
+the devices; let the safety supervisor check; let the application compute
+and stage set-points; write them; record. Frames cross the bus in both modes.
+
+- :class:`LockstepClock`: control time is ``k * period``; nothing waits on the
+  wall clock, the loop just waits for the answers (the emulated rig advances
+  exactly one period per SYNC). As fast as the CPU allows; deterministic.
+- :class:`RealTimeClock`: SYNC on a wall-clock deadline (sleep, then spin the
+  last ``spin`` seconds); the period error of every SYNC is kept and late
+  cycles are counted as overruns.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from hicdev.wire.port import CanPort
+
+SYNC_ID = 0x080
+
+
+class CycleApp(Protocol):
+    def cycle(self, t: float, stopped: bool) -> None: ...
+
+
+class LockstepClock:
+    lockstep = True
+
+    def __init__(self, period: float):
+        self.period = period
+        self.answer_timeout = 2.0  # wall seconds; only a dead peer takes this long
+
+    def start(self) -> None:
+        pass
+
+    def wait(self, k: int) -> float:
+        return k * self.period
+
+    def answer_deadline(self, k: int) -> float:
+        return time.monotonic() + self.answer_timeout
+
+    def stats(self) -> dict:
+        return {}
+
+
+class RealTimeClock:
+    lockstep = False
+
+    def __init__(self, period: float, spin: float = 0.0002, capacity: int = 0, fifo_priority: int = 0):
+        self.period = period
+        self.spin = spin
+        self.fifo_priority = fifo_priority
+        self.errors = np.zeros(capacity or 1 << 16)
+        self.n = 0
+        self.overruns = 0
+        self.t0 = 0.0
+
+    def start(self) -> None:
+        # A short GIL switch interval keeps the other threads (emulator) from
+        # holding the controller off for milliseconds (performance.md).
+        sys.setswitchinterval(5e-4)
+        if self.fifo_priority and hasattr(os, "sched_setscheduler"):
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
+            except (PermissionError, OSError):
+                self.fifo_priority = 0
+        self.t0 = time.perf_counter() + self.period
+
+    def wait(self, k: int) -> float:
+        deadline = self.t0 + k * self.period
+        now = time.perf_counter()
+        if deadline - now > self.spin:
+            time.sleep(deadline - now - self.spin)
+        while True:
+            now = time.perf_counter()
+            if now >= deadline:
+                break
+        err = now - deadline
+        if err > self.period:
+            self.overruns += 1
+        if self.n >= len(self.errors):
+            self.errors = np.concatenate([self.errors, np.zeros(len(self.errors))])
+        self.errors[self.n] = err
+        self.n += 1
+        return k * self.period
+
+    def answer_deadline(self, k: int) -> float:
+        # Answers must be in before most of the period is gone.
+        return time.monotonic() + 0.7 * self.period
+
+    def stats(self) -> dict:
+        e = np.abs(self.errors[: self.n])
+        if not len(e):
+            return {"cycles": 0}
+        elapsed = self.n * self.period
+        return {
+            "cycles": self.n,
+            "p50_error_us": float(np.percentile(e, 50) * 1e6),
+            "p99_error_us": float(np.percentile(e, 99) * 1e6),
+            "max_error_us": float(e.max() * 1e6),
+            "overruns": self.overruns,
+            "achieved_rate_hz": self.n / (elapsed + float(self.errors[self.n - 1])) if elapsed else 0.0,
+        }
+
+
+@dataclass
+class LoopStats:
+    cycles: int = 0
+    late_answers: int = 0
+    wall_s: float = 0.0
+    cpu_s: float = 0.0
+    sim_s: float = 0.0
+    clock: dict = field(default_factory=dict)
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s else 0.0
+
+
+class ControlLoop:
+    """Runs cycles of SYNC, read, check, compute, write over one port."""
+
+    def __init__(self, port: CanPort, devices: list, safety, app: CycleApp, clock,
+                 on_cycle_end: Callable[[float], None] | None = None, max_missed: int = 3):
+        self.port = port
+        self.devices = devices
+        self.safety = safety
+        self.app = app
+        self.clock = clock
+        self.on_cycle_end = on_cycle_end
+        self.max_missed = max_missed  # consecutive cycles without an answer before a stop
+        self.t = 0.0
+        self.k = 0
+        port.now = self._now
+        self._missed = 0
+        self.stats = LoopStats()
+
+    def _now(self) -> float:
+        return self.t
+
+    def _all_fresh(self) -> bool:
+        for d in self.devices:
+            if not d.pending:
+                return False
+        return True
+
+    def _wait_answers(self) -> bool:
+        port = self.port
+        port.poll(0.0)
+        if self._all_fresh():
+            return True
+        deadline = self.clock.answer_deadline(self.k)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return self._all_fresh()
+            port.poll(min(left, 0.0005))
+            if self._all_fresh():
+                return True
+
+    def step(self) -> None:
+        """One cycle."""
+        self.t = self.clock.wait(self.k)
+        self.port.send(SYNC_ID, b"")
+        answered = self._wait_answers()
+        for d in self.devices:
+            d.read()
+        safety = self.safety
+        if not answered:
+            self.stats.late_answers += 1
+            self._missed += 1
+            if self._missed >= self.max_missed and not safety.stopped:
+                missing = [d.name for d in self.devices if not d.fresh]
+                safety.trigger(self.t, "no_answer", f"no answer for {self._missed} cycles from {', '.join(missing)}")
+        else:
+            self._missed = 0
+        app = self.app
+        pos = app.positions()
+        stopped = safety.check(self.t, pos, app.velocities(), app.forces())
+        app.cycle(self.t, stopped)
+        if self.on_cycle_end is not None:
+            self.on_cycle_end(self.t)
+        self.k += 1
+
+    def run(self, duration: float | None = None, until: Callable[[], bool] | None = None) -> LoopStats:
+        n = None if duration is None else int(round(duration / self.clock.period))
+        self.clock.start()
+        w0, c0 = time.perf_counter(), time.process_time()
+        start_k = self.k
+        try:
+            while (n is None or self.k - start_k < n) and not (until and until()):
+                self.step()
+        finally:
+            s = self.stats
+            s.cycles += self.k - start_k
+            s.wall_s += time.perf_counter() - w0
+            s.cpu_s += time.process_time() - c0
+            s.sim_s = self.k * self.clock.period
+            s.clock = self.clock.stats()
+        return s

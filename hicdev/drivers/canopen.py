@@ -1,0 +1,263 @@
+"""CiA 301 client pieces over a :class:`~hicdev.wire.port.CanPort`: NMT, SDO, heartbeat and EMCY.
+
+Written on the port rather than on ``canopen.Network`` so that a driver shares
+the controller's single port (one receive path, every frame tapped) and runs
+in lockstep, where answers arrive on the sender's thread. The canopen package
+supplies the object dictionary (EDS types) and the abort code texts.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Callable
+
+from canopen.objectdictionary import ObjectDictionary, ODVariable
+from canopen.sdo.exceptions import SdoAbortedError
+
+from hicdev.devices import DeviceError
+from hicdev.wire.port import CanPort
+
+NMT_COMMANDS = {"start": 0x01, "stop": 0x02, "pre-operational": 0x80,
+                "reset node": 0x81, "reset communication": 0x82}
+NMT_STATE_NAMES = {0x00: "BOOT-UP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
+
+EMCY_TEXT = {
+    0x0000: "error reset / no error", 0x1000: "generic error", 0x2310: "continuous over-current",
+    0x2320: "short circuit", 0x3210: "DC-link over-voltage", 0x3220: "DC-link under-voltage",
+    0x4210: "amplifier over-temperature", 0x4310: "motor over-temperature", 0x6320: "parameter error",
+    0x7305: "incremental encoder error", 0x8110: "CAN overrun", 0x8130: "heartbeat / life guard error",
+    0x8210: "PDO not processed due to length error", 0x8611: "following error",
+}
+
+
+def emcy_text(code: int) -> str:
+    """Meaning of an EMCY error code (CiA 301/402 generic codes; else its class)."""
+    if code in EMCY_TEXT:
+        return EMCY_TEXT[code]
+    classes = {0x1: "generic", 0x2: "current", 0x3: "voltage", 0x4: "temperature", 0x5: "device hardware",
+               0x6: "device software", 0x7: "additional modules", 0x8: "monitoring", 0x9: "external error",
+               0xF: "additional functions", 0xFF: "device specific"}
+    return f"{classes.get(code >> 12, 'unknown')} error"
+
+
+def nmt_command(port: CanPort, cmd: int | str, node: int) -> None:
+    """Send an NMT command (0x000 [command, node]); ``node`` 0 addresses every node."""
+    if isinstance(cmd, str):
+        if cmd not in NMT_COMMANDS:
+            raise ValueError(f"NMT command {cmd!r}: expected one of {', '.join(NMT_COMMANDS)} or a number")
+        cmd = NMT_COMMANDS[cmd]
+    if cmd not in NMT_COMMANDS.values():
+        raise ValueError(f"NMT command 0x{cmd:02X} is not a CiA 301 command")
+    if not 0 <= node <= 127:
+        raise ValueError(f"NMT node {node}: expected 0 (all) or 1..127")
+    port.send(0x000, bytes((cmd, node)))
+
+
+class SdoAbort(DeviceError):
+    """The server aborted an SDO transfer: ``code``, ``index``, ``subindex`` and the meaning."""
+
+    def __init__(self, code: int, index: int, subindex: int, node_id: int | None = None, action: str = ""):
+        self.code, self.index, self.subindex = code, index, subindex
+        self.meaning = SdoAbortedError.CODES.get(code, "unknown abort code")
+        where = f"node {node_id} " if node_id is not None else ""
+        what = f"{action} of " if action else ""
+        super().__init__(f"SDO {what}0x{index:04X}:{subindex:02X} aborted by {where}"
+                         f"with 0x{code:08X}: {self.meaning}")
+
+
+class SdoTimeout(DeviceError):
+    """No (or no valid) SDO response in time."""
+
+
+_REQ = struct.Struct("<BHB4s")
+
+
+class SdoClient:
+    """SDO client (expedited and segmented transfers) for one node over a port.
+
+    ``od`` (a canopen ObjectDictionary, e.g. from the node's EDS) enables the
+    typed helpers :meth:`read` and :meth:`write`.
+    """
+
+    def __init__(self, port: CanPort, node_id: int, timeout: float = 0.5, od: ObjectDictionary | None = None):
+        if not 1 <= node_id <= 127:
+            raise ValueError(f"SDO node id {node_id}: expected 1..127")
+        self.port, self.node_id, self.timeout, self.od = port, node_id, timeout, od
+        self._tx = 0x600 + node_id
+        self._response: bytes | None = None
+        self._waiting = False
+        port.subscribe(0x580 + node_id, self._on_response)
+
+    def close(self) -> None:
+        self.port.unsubscribe(0x580 + self.node_id, self._on_response)
+
+    def _on_response(self, msg) -> None:
+        if self._waiting:
+            self._response = bytes(msg.data)
+
+    def _request(self, data: bytes, index: int, sub: int, action: str) -> bytes:
+        self._response = None
+        self._waiting = True
+        try:
+            self.port.send(self._tx, data)
+            if not self.port.wait_until(lambda: self._response is not None, self.timeout):
+                self._abort(index, sub, 0x05040000)
+                raise SdoTimeout(f"SDO {action} of 0x{index:04X}:{sub:02X}: node {self.node_id} "
+                                 f"did not answer within {self.timeout:g} s")
+        finally:
+            self._waiting = False
+        resp = self._response
+        if len(resp) < 8:
+            raise SdoTimeout(f"SDO {action} of 0x{index:04X}:{sub:02X}: node {self.node_id} sent a "
+                             f"{len(resp)}-byte response, expected 8")
+        if resp[0] == 0x80:
+            code = int.from_bytes(resp[4:8], "little")
+            raise SdoAbort(code, index, sub, self.node_id, action)
+        return resp
+
+    def _abort(self, index: int, sub: int, code: int) -> None:
+        try:
+            self.port.send(self._tx, _REQ.pack(0x80, index, sub, code.to_bytes(4, "little")))
+        except Exception:
+            pass  # the transfer is dead either way
+
+    def _check_echo(self, resp: bytes, index: int, sub: int, action: str) -> None:
+        if resp[1] | resp[2] << 8 != index or resp[3] != sub:
+            self._abort(index, sub, 0x08000000)
+            raise SdoTimeout(f"SDO {action} of 0x{index:04X}:{sub:02X}: node {self.node_id} answered for "
+                             f"0x{resp[1] | resp[2] << 8:04X}:{resp[3]:02X}")
+
+    def upload(self, index: int, sub: int = 0) -> bytes:
+        """Read an object's bytes (expedited or segmented, as the server chooses)."""
+        resp = self._request(_REQ.pack(0x40, index, sub, b"\0\0\0\0"), index, sub, "upload")
+        if resp[0] >> 5 != 2:
+            self._abort(index, sub, 0x05040001)
+            raise SdoTimeout(f"SDO upload of 0x{index:04X}:{sub:02X}: unexpected response {resp.hex()}")
+        self._check_echo(resp, index, sub, "upload")
+        cmd = resp[0]
+        if cmd & 0x02:  # expedited
+            n = 4 - ((cmd >> 2) & 0x03) if cmd & 0x01 else 4
+            return resp[4:4 + n]
+        size = int.from_bytes(resp[4:8], "little") if cmd & 0x01 else None
+        data = bytearray()
+        toggle = 0
+        while True:
+            seg = self._request(bytes((0x60 | toggle << 4,)) + bytes(7), index, sub, "upload")
+            if seg[0] >> 5 != 0 or (seg[0] >> 4) & 1 != toggle:
+                self._abort(index, sub, 0x05030000)
+                raise SdoTimeout(f"SDO upload of 0x{index:04X}:{sub:02X}: bad segment {seg.hex()}")
+            data += seg[1:8 - ((seg[0] >> 1) & 0x07)]
+            if seg[0] & 0x01:
+                break
+            toggle ^= 1
+        if size is not None and len(data) != size:
+            raise SdoTimeout(f"SDO upload of 0x{index:04X}:{sub:02X}: got {len(data)} bytes, "
+                             f"the server announced {size}")
+        return bytes(data)
+
+    def download(self, index: int, sub: int, data: bytes, segmented: bool = False) -> None:
+        """Write an object's bytes (expedited up to 4 bytes unless ``segmented``, segmented beyond)."""
+        data = bytes(data)
+        n = len(data)
+        if 0 < n <= 4 and not segmented:
+            cmd = 0x23 | (4 - n) << 2
+            resp = self._request(_REQ.pack(cmd, index, sub, data + bytes(4 - n)), index, sub, "download")
+            self._expect_download_ack(resp, index, sub)
+            return
+        resp = self._request(_REQ.pack(0x21, index, sub, n.to_bytes(4, "little")), index, sub, "download")
+        self._expect_download_ack(resp, index, sub)
+        toggle = 0
+        for off in range(0, max(n, 1), 7):
+            chunk = data[off:off + 7]
+            last = off + 7 >= n
+            cmd = toggle << 4 | (7 - len(chunk)) << 1 | int(last)
+            seg = self._request(bytes((cmd,)) + chunk + bytes(7 - len(chunk)), index, sub, "download")
+            if seg[0] >> 5 != 1 or (seg[0] >> 4) & 1 != toggle:
+                self._abort(index, sub, 0x05030000)
+                raise SdoTimeout(f"SDO download of 0x{index:04X}:{sub:02X}: bad segment answer {seg.hex()}")
+            toggle ^= 1
+
+    def _expect_download_ack(self, resp: bytes, index: int, sub: int) -> None:
+        if resp[0] != 0x60:
+            self._abort(index, sub, 0x05040001)
+            raise SdoTimeout(f"SDO download of 0x{index:04X}:{sub:02X}: unexpected response {resp.hex()}")
+        self._check_echo(resp, index, sub, "download")
+
+    # -- typed helpers (need the object dictionary) ---------------------
+    def variable(self, index: int, sub: int = 0) -> ODVariable:
+        if self.od is None:
+            raise DeviceError("typed SDO access needs the node's object dictionary (od=...)")
+        try:
+            entry = self.od[index]
+            return entry if isinstance(entry, ODVariable) else entry[sub]
+        except KeyError:
+            raise DeviceError(f"0x{index:04X}:{sub:02X} is not in the object dictionary of node "
+                              f"{self.node_id}") from None
+
+    def read(self, index: int, sub: int = 0):
+        """Upload and decode with the object's EDS data type."""
+        return self.variable(index, sub).decode_raw(self.upload(index, sub))
+
+    def write(self, index: int, sub: int, value) -> None:
+        """Encode with the object's EDS data type and download."""
+        var = self.variable(index, sub)
+        try:
+            data = var.encode_raw(value)
+        except (ValueError, TypeError, struct.error) as exc:
+            raise ValueError(f"value {value!r} does not fit 0x{index:04X}:{sub:02X} {var.name}: {exc}") from None
+        self.download(index, sub, data)
+
+
+class HeartbeatConsumer:
+    """Heartbeat and boot-up frames (0x700 + node) of one node, on the port's control clock."""
+
+    def __init__(self, port: CanPort, node_id: int, on_frame: Callable[[int, float], None] | None = None):
+        self.port, self.node_id = port, node_id
+        self.state: int | None = None      # last NMT state reported
+        self.last_time: float | None = None
+        self.bootups = 0
+        self.frames = 0
+        self.on_frame = on_frame
+        port.subscribe(0x700 + node_id, self._on_frame)
+
+    def _on_frame(self, msg) -> None:
+        if msg.dlc < 1:
+            return
+        state = msg.data[0] & 0x7F
+        now = self.port.now()
+        self.state, self.last_time = state, now
+        self.frames += 1
+        if state == 0x00:
+            self.bootups += 1
+        if self.on_frame is not None:
+            self.on_frame(state, now)
+
+    def silent_for(self, now: float | None = None) -> float:
+        """Seconds since the last frame (inf if none yet)."""
+        if self.last_time is None:
+            return float("inf")
+        return (self.port.now() if now is None else now) - self.last_time
+
+    def close(self) -> None:
+        self.port.unsubscribe(0x700 + self.node_id, self._on_frame)
+
+
+_EMCY = struct.Struct("<HB5s")
+
+
+class EmcyConsumer:
+    """EMCY frames (0x080 + node): ``on_emcy(code, error_register, manufacturer_bytes)``."""
+
+    def __init__(self, port: CanPort, node_id: int, on_emcy: Callable[[int, int, bytes], None]):
+        self.port, self.node_id, self.on_emcy = port, node_id, on_emcy
+        self.last: tuple[int, int, bytes] | None = None
+        port.subscribe(0x080 + node_id, self._on_frame)
+
+    def _on_frame(self, msg) -> None:
+        data = bytes(msg.data).ljust(8, b"\0")
+        code, reg, manuf = _EMCY.unpack(data)
+        self.last = (code, reg, manuf)
+        self.on_emcy(code, reg, manuf)
+
+    def close(self) -> None:
+        self.port.unsubscribe(0x080 + self.node_id, self._on_frame)

@@ -1,0 +1,509 @@
+"""A Copley servo amplifier (ThrustTube linear axis) over CANopen: CiA 402 cyclic synchronous position.
+
+Per cycle the loop sends SYNC; the drive answers TPDO1 (statusword + position
+actual); :meth:`CiA402Drive.read` decodes it, the controller stages a target
+with :meth:`set_target`, and :meth:`write` sends RPDO1 (controlword + target
+position). RPDO1 is asynchronous (type 255), so a controlword (quick stop,
+disable) takes effect on receipt; the drive latches the target at the next
+SYNC, as cyclic synchronous position mode does.
+
+Everything slow (finding the drive, configuring it, the state transitions) is
+confirmed over SDO and raises :class:`DeviceError` naming what failed. The
+per-cycle :meth:`read`/:meth:`write` are plain attribute work and one frame.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import Callable
+
+import canopen
+
+from hicdev.devices import DeviceError, DeviceEvent
+from hicdev.drivers.canopen import (NMT_STATE_NAMES, EmcyConsumer, HeartbeatConsumer, SdoClient, emcy_text,
+                                    nmt_command)
+from hicdev.specs import spec_path
+from hicdev.wire.port import CanPort
+
+EDS_NAME = "copley_thrusttube.eds"
+
+
+def eds_path() -> str:
+    """Path of the Copley drive's EDS (package data of hicdev.specs)."""
+    return str(spec_path(EDS_NAME))
+
+
+# CiA 402 states by statusword (canopen's profiles/p402 table).
+_SW_MASKS = (
+    ("NOT READY TO SWITCH ON", 0x4F, 0x00), ("SWITCH ON DISABLED", 0x4F, 0x40),
+    ("READY TO SWITCH ON", 0x6F, 0x21), ("SWITCHED ON", 0x6F, 0x23), ("OPERATION ENABLED", 0x6F, 0x27),
+    ("QUICK STOP ACTIVE", 0x6F, 0x07), ("FAULT REACTION ACTIVE", 0x4F, 0x0F), ("FAULT", 0x4F, 0x08),
+)
+
+
+def state_of(statusword: int) -> str:
+    """The CiA 402 state a statusword shows ("UNKNOWN" if none matches)."""
+    for name, mask, value in _SW_MASKS:
+        if statusword & mask == value:
+            return name
+    return "UNKNOWN"
+
+
+_STATE_BY_BITS = tuple(state_of(bits) for bits in range(0x80))  # indexed by statusword & 0x7F
+
+CW_DISABLE_VOLTAGE, CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE_OPERATION, CW_FAULT_RESET = (
+    0x0000, 0x0002, 0x0006, 0x0007, 0x000F, 0x0080)
+SW_FAULT, SW_REMOTE = 0x0008, 0x0200
+DESIRED_STATE_CANOPEN = 30  # Copley 0x2300
+MODE_CSP = 8
+DEVICE_PROFILE_402 = 402
+
+COPLEY_FAULT_BITS = {
+    0x001: "flash corrupt", 0x002: "ADC offset", 0x004: "short circuit", 0x008: "amplifier over-temperature",
+    0x010: "motor over-temperature", 0x020: "over-voltage", 0x040: "under-voltage", 0x080: "encoder power",
+    0x100: "phasing error", 0x200: "tracking error", 0x400: "I2t limit",
+}
+
+
+def copley_faults(bits: int) -> str:
+    """Copley latched fault bits (0x2183) as text."""
+    names = [text for bit, text in COPLEY_FAULT_BITS.items() if bits & bit]
+    return ", ".join(names) if names else "none"
+
+
+_RPDO1 = struct.Struct("<Hl")  # controlword, target position
+_TPDO1 = struct.Struct("<Hl")  # statusword, position actual
+_INT32 = (-(1 << 31), (1 << 31) - 1)
+
+
+class CiA402Drive:
+    """One CiA 402 axis (a Copley amplifier) on a shared :class:`CanPort`; implements ``devices.Axis``.
+
+    ``counts_per_m`` may be negative to flip the axis. ``following_error_m``
+    and ``quick_stop_decel`` (m/s^2) are written to 0x6065 and 0x6085;
+    ``quick_stop_option`` to 0x605A (2: ramp, then switch on disabled).
+    """
+
+    # Every object this driver touches and how: the EDS test checks these against the EDS,
+    # and the SDO helpers refuse an object that is not listed here.
+    USES: dict[tuple[int, int], str] = {
+        (0x1000, 0): "r", (0x1001, 0): "r", (0x2183, 0): "r", (0x6041, 0): "r", (0x6061, 0): "r",
+        (0x6064, 0): "r",
+        (0x2300, 0): "w", (0x6060, 0): "w", (0x1006, 0): "w", (0x1017, 0): "w", (0x605A, 0): "w",
+        (0x6065, 0): "w", (0x6085, 0): "w", (0x6040, 0): "w",
+        (0x1400, 1): "w", (0x1400, 2): "w", (0x1800, 1): "w", (0x1800, 2): "w",
+        (0x1401, 1): "w", (0x1801, 1): "w",
+        (0x1600, 0): "rw", (0x1600, 1): "rw", (0x1600, 2): "rw",
+        (0x1A00, 0): "rw", (0x1A00, 1): "rw", (0x1A00, 2): "rw",
+    }
+    # Objects mapped into PDOs: "rpdo" (the driver writes them), "tpdo" (the drive sends them).
+    PDO_USES: dict[tuple[int, int], str] = {
+        (0x6040, 0): "rpdo", (0x607A, 0): "rpdo", (0x6041, 0): "tpdo", (0x6064, 0): "tpdo",
+    }
+    RPDO1_MAP = (0x60400010, 0x607A0020)
+    TPDO1_MAP = (0x60410010, 0x60640020)
+
+    def __init__(self, port: CanPort, node_id: int, name: str, counts_per_m: float = 1e6,
+                 cycle_period_us: int = 1000, heartbeat_ms: int = 100,
+                 events: Callable[[DeviceEvent], None] | None = None, sdo_timeout: float = 0.5,
+                 following_error_m: float = 0.01, quick_stop_decel: float = 20.0, quick_stop_option: int = 2,
+                 state_timeout: float = 1.0, eds: str | None = None):
+        if not 1 <= node_id <= 127:
+            raise ValueError(f"{name}: CANopen node id {node_id} is not in 1..127")
+        if not counts_per_m or not math.isfinite(counts_per_m):
+            raise ValueError(f"{name}: counts_per_m must be finite and nonzero, got {counts_per_m!r}")
+        if not 100 <= cycle_period_us <= 1_000_000:
+            raise ValueError(f"{name}: cycle period {cycle_period_us} us is outside 100..1e6 us")
+        if not 0 <= heartbeat_ms <= 0xFFFF:
+            raise ValueError(f"{name}: heartbeat {heartbeat_ms} ms is outside 0..65535 ms")
+        if not following_error_m > 0 or not quick_stop_decel > 0:
+            raise ValueError(f"{name}: following_error_m and quick_stop_decel must be > 0")
+        self.port = port
+        self.node_id = node_id
+        self.name = name
+        self.counts_per_m = float(counts_per_m)
+        self._inv_cpm = 1.0 / self.counts_per_m
+        self.cycle_period_us = int(cycle_period_us)
+        self._period = self.cycle_period_us * 1e-6
+        self.heartbeat_ms = int(heartbeat_ms)
+        self.following_error_m = float(following_error_m)
+        self.quick_stop_decel = float(quick_stop_decel)
+        self.quick_stop_option = int(quick_stop_option)
+        self.state_timeout = state_timeout
+        self.events = events
+        self.od = canopen.import_od(eds or eds_path(), node_id)
+        self.sdo = SdoClient(port, node_id, sdo_timeout, self.od)
+        self._hb = HeartbeatConsumer(port, node_id, self._on_heartbeat)
+        self._emcy = EmcyConsumer(port, node_id, self._on_emcy)
+        self._rpdo_cob = 0x200 + node_id
+        self._tpdo_cob = 0x180 + node_id
+        port.subscribe(self._tpdo_cob, self._on_tpdo)
+        self._send = port.send
+        self._pack = _RPDO1.pack
+        self._unpack = _TPDO1.unpack_from
+
+        self._configured = False
+        self._started = False          # NMT operational, as far as we know
+        self._seen_operational = False # a heartbeat has confirmed it since
+        self._hb_timeout = 0.0         # 0: supervision off
+        self._hb_lost = False
+        self._controlword = CW_DISABLE_VOLTAGE
+        self._target_counts = 0
+        self._statusword = 0
+        self._state = _STATE_BY_BITS[0]
+        self._position = 0.0
+        self._velocity = 0.0
+        self._have_sample = False
+        self._t_sample = 0.0
+        self._rx_sw = 0
+        self._rx_pos = 0
+        self._rx_time = 0.0
+        self._rx_count = 0
+        self._pending = False
+        self._fresh = False
+        self.last_emcy: tuple[int, int, bytes] | None = None
+
+    # ------------------------------------------------------------------ events
+    def _emit(self, kind: str, message: str, critical: bool = True, **data) -> None:
+        if self.events is not None:
+            self.events(DeviceEvent(self.name, kind, message, self.port.now(), data, critical))
+
+    def _on_heartbeat(self, state: int, now: float) -> None:
+        if self._hb_lost:
+            self._hb_lost = False
+            self._emit("heartbeat", f"heartbeat of node {self.node_id} is back ({NMT_STATE_NAMES.get(state)})",
+                       critical=False)
+        if state == 0x00:
+            if self._configured:
+                self._emit("state", f"node {self.node_id} booted again: its configuration is lost", node=self.node_id)
+            self._configured = self._started = self._seen_operational = False
+        elif state == 0x05:
+            self._seen_operational = self._started
+        elif self._seen_operational:  # not a heartbeat still in flight from before our NMT start
+            self._started = self._seen_operational = False
+            self._emit("state", f"node {self.node_id} left NMT operational "
+                                f"({NMT_STATE_NAMES.get(state, hex(state))})", node=self.node_id)
+
+    def _on_emcy(self, code: int, reg: int, manuf: bytes) -> None:
+        self.last_emcy = (code, reg, manuf)
+        if code == 0:
+            self._emit("emcy", "EMCY 0x0000: error reset", critical=False, code=0, register=reg)
+        else:
+            self._emit("emcy", f"EMCY 0x{code:04X} ({emcy_text(code)}), error register 0x{reg:02X}",
+                       code=code, register=reg, manufacturer=manuf.hex())
+
+    def _on_tpdo(self, msg) -> None:
+        data = msg.data
+        if len(data) < 6:
+            self._emit("frame_gap", f"TPDO1 of node {self.node_id} has {len(data)} bytes, expected 6",
+                       critical=False)
+            return
+        self._rx_sw, self._rx_pos = self._unpack(data)
+        self._rx_time = self.port.now()
+        self._rx_count += 1
+        self._pending = True
+
+    # ------------------------------------------------------------------ bring-up
+    def find(self, timeout: float = 2.0) -> None:
+        """Find the drive whether it booted before or after now: boot-up or heartbeat, else reset communication."""
+        port = self.port
+        port.poll(0.0)
+        deadline = port.wall() + timeout
+        if not self._hb.frames:
+            seen = lambda: self._hb.frames > 0  # noqa: E731
+            if not port.wait_until(seen, min(0.05, timeout / 4)):
+                while not self._hb.frames:
+                    left = deadline - port.wall()
+                    if left <= 0:
+                        raise DeviceError(f"{self.name}: no CANopen node {self.node_id} on the bus: no boot-up or "
+                                          f"heartbeat within {timeout:g} s, also after NMT reset communication")
+                    nmt_command(port, "reset communication", self.node_id)
+                    port.wait_until(seen, min(0.2, left))
+        if self._hb.state == 0x04:  # NMT stopped answers no SDO
+            nmt_command(port, "pre-operational", self.node_id)
+        device_type = self._read(0x1000)
+        if device_type & 0xFFFF != DEVICE_PROFILE_402:
+            raise DeviceError(f"{self.name}: node {self.node_id} has device type 0x{device_type:08X}, "
+                              f"not a CiA 402 drive (profile {device_type & 0xFFFF})")
+
+    def configure(self) -> None:
+        """Copley desired state 30, CSP mode, cycle, heartbeat, limits, PDO maps; then NMT start."""
+        nmt_command(self.port, "pre-operational", self.node_id)
+        self._started = self._seen_operational = False
+        self._write(0x2300, 0, DESIRED_STATE_CANOPEN)
+        self._write(0x6060, 0, MODE_CSP)
+        self._wait_for(lambda: self._read(0x6061) == MODE_CSP, "0x6061 mode display to show CSP (8)")
+        self._write(0x1006, 0, self.cycle_period_us)
+        self._write(0x1017, 0, self.heartbeat_ms)
+        self._write(0x605A, 0, self.quick_stop_option)
+        self._write(0x6065, 0, min(0xFFFFFFFE, round(abs(self.following_error_m * self.counts_per_m))))
+        self._write(0x6085, 0, min(0xFFFFFFFF, round(abs(self.quick_stop_decel * self.counts_per_m))))
+        self._map_pdo(0x1400, 0x1600, self._rpdo_cob, 255, self.RPDO1_MAP)
+        self._map_pdo(0x1800, 0x1A00, self._tpdo_cob, 1, self.TPDO1_MAP)
+        for comm, cob in ((0x1401, 0x300), (0x1801, 0x280)):
+            if comm in self.od:
+                self._write(comm, 1, 0x80000000 | (cob + self.node_id))
+        nmt_command(self.port, "start", self.node_id)
+        self._started = self._configured = True
+        self._hb_timeout = 3e-3 * self.heartbeat_ms
+        self._hb.last_time = self.port.now()  # supervision starts now, with the period just set
+        self._hb_lost = False
+
+    def _map_pdo(self, comm: int, mapping: int, cob: int, ttype: int, entries: tuple[int, ...]) -> None:
+        """The CiA 301 procedure: disable, clear, write entries, set count, enable; then read back."""
+        self._write(comm, 1, 0x80000000 | cob)
+        self._write(mapping, 0, 0)
+        for k, entry in enumerate(entries, 1):
+            self._write(mapping, k, entry)
+        self._write(mapping, 0, len(entries))
+        self._write(comm, 2, ttype)
+        self._write(comm, 1, cob)
+        got = tuple(self._read(mapping, k) for k in range(1, self._read(mapping, 0) + 1))
+        if got != entries:
+            raise DeviceError(f"{self.name}: PDO map 0x{mapping:04X} reads back "
+                              f"{[hex(e) for e in got]}, wrote {[hex(e) for e in entries]}")
+
+    # ------------------------------------------------------------------ SDO helpers
+    def _check_use(self, index: int, sub: int, how: str) -> None:
+        mode = self.USES.get((index, sub))
+        if mode is None or how not in mode:
+            raise DeviceError(f"{self.name}: driver bug: 0x{index:04X}:{sub:02X} used for {how!r} "
+                              "but not declared in CiA402Drive.USES")
+
+    def _read(self, index: int, sub: int = 0):
+        self._check_use(index, sub, "r")
+        return self.sdo.read(index, sub)
+
+    def _write(self, index: int, sub: int, value) -> None:
+        self._check_use(index, sub, "w")
+        self.sdo.write(index, sub, value)
+
+    def _wait_for(self, done: Callable[[], bool], what: str) -> None:
+        deadline = self.port.wall() + self.state_timeout
+        while not done():
+            if self.port.wall() > deadline:
+                raise DeviceError(f"{self.name}: timed out after {self.state_timeout:g} s waiting for {what}")
+            self.port.poll(0.002)
+
+    def read_statusword(self) -> int:
+        """Statusword by SDO upload (works without SYNC); updates :attr:`state`."""
+        sw = self._read(0x6041)
+        self._set_status(sw)
+        return sw
+
+    def latched_faults(self) -> int:
+        """Copley latched fault bits (0x2183) by SDO."""
+        return self._read(0x2183)
+
+    # ------------------------------------------------------------------ state transitions
+    def _command(self, cw: int) -> None:
+        """A controlword now: by RPDO when the drive is operational (applied on receipt), else by SDO."""
+        self._controlword = cw
+        if self._started:
+            self._send(self._rpdo_cob, self._pack(cw, self._target_counts))
+        else:
+            self._write(0x6040, 0, cw)
+
+    def _transition(self, cw: int, expected: tuple[str, ...], action: str) -> str:
+        """Send ``cw`` by SDO (confirmed) and verify the state from the statusword (SDO or TPDO)."""
+        self._controlword = cw
+        self._write(0x6040, 0, cw)
+        rx0 = self._rx_count
+        deadline = self.port.wall() + self.state_timeout
+        while True:
+            self.port.poll(0.0)
+            if self._rx_count != rx0 and _STATE_BY_BITS[self._rx_sw & 0x7F] in expected:
+                self._set_status(self._rx_sw)
+                return self._state
+            sw = self.read_statusword()
+            if self._state in expected:
+                return self._state
+            if self.port.wall() > deadline:
+                hint = ""
+                if not sw & SW_REMOTE:
+                    hint = "; remote bit 9 is clear: the drive ignores the controlword (0x2300 is not 30: configure())"
+                raise DeviceError(f"{self.name}: {action}: sent controlword 0x{cw:04X} and expected "
+                                  f"{' or '.join(expected)}, the drive is in {self._state} "
+                                  f"(statusword 0x{sw:04X}){hint}")
+            self.port.poll(0.002)
+
+    def enable(self) -> None:
+        """Shutdown, switch on, enable operation, each verified; from FAULT call :meth:`fault_reset` first."""
+        sw = self.read_statusword()
+        state = self._state
+        if state in ("FAULT", "FAULT REACTION ACTIVE"):
+            try:
+                bits = self.latched_faults()
+                faults = f"latched faults 0x{bits:04X}: {copley_faults(bits)}"
+            except DeviceError as exc:
+                faults = f"latched faults unknown ({exc})"
+            raise DeviceError(f"{self.name}: cannot enable: the drive is in {state} ({faults}); "
+                              "call fault_reset() first")
+        if state == "OPERATION ENABLED":
+            return
+        if not sw & SW_REMOTE:
+            raise DeviceError(f"{self.name}: cannot enable: remote bit 9 of statusword 0x{sw:04X} is clear, the "
+                              "drive ignores the controlword (Copley desired state 0x2300 is not 30: call configure())")
+        self._target_counts = self._read(0x6064)  # hold where the cart is
+        if state == "QUICK STOP ACTIVE":
+            state = self._transition(CW_DISABLE_VOLTAGE, ("SWITCH ON DISABLED",), "enable (leave quick stop)")
+        if state == "NOT READY TO SWITCH ON":
+            self._wait_for(self._left_not_ready, "the drive to leave NOT READY TO SWITCH ON")
+            state = self._state
+        if state == "SWITCH ON DISABLED":
+            state = self._transition(CW_SHUTDOWN, ("READY TO SWITCH ON",), "enable: shutdown")
+        if state == "READY TO SWITCH ON":
+            state = self._transition(CW_SWITCH_ON, ("SWITCHED ON",), "enable: switch on")
+        self._transition(CW_ENABLE_OPERATION, ("OPERATION ENABLED",), "enable: enable operation")
+
+    def _left_not_ready(self) -> bool:
+        self.read_statusword()
+        return self._state != "NOT READY TO SWITCH ON"
+
+    def disable(self) -> None:
+        """Disable voltage, verified: the motor is off (switch on disabled, or fault)."""
+        self._transition(CW_DISABLE_VOLTAGE, ("SWITCH ON DISABLED", "FAULT", "NOT READY TO SWITCH ON"), "disable")
+
+    def quick_stop(self) -> None:
+        """Quick stop now (the drive ramps per 0x605A); does not wait."""
+        self._command(CW_QUICK_STOP)
+
+    def emergency_stop(self) -> None:
+        """Quick stop and then disable voltage, both sent at once; never blocks on an answer."""
+        self._controlword = CW_DISABLE_VOLTAGE
+        if self._started:
+            self._send(self._rpdo_cob, self._pack(CW_QUICK_STOP, self._target_counts))
+            self._send(self._rpdo_cob, self._pack(CW_DISABLE_VOLTAGE, self._target_counts))
+        else:  # not operational: unconfirmed expedited SDO downloads of 0x6040
+            for cw in (CW_QUICK_STOP, CW_DISABLE_VOLTAGE):
+                self._send(0x600 + self.node_id, bytes((0x2B, 0x40, 0x60, 0x00, cw & 0xFF, cw >> 8, 0, 0)))
+
+    def fault_reset(self) -> None:
+        """Rising edge of controlword bit 7; verified: the drive leaves FAULT for switch on disabled."""
+        self._write(0x6040, 0, CW_DISABLE_VOLTAGE)  # bit 7 low first: the reset is its rising edge
+        self._transition(CW_FAULT_RESET, ("SWITCH ON DISABLED",), "fault reset")
+        self._controlword = CW_DISABLE_VOLTAGE
+        self._write(0x6040, 0, CW_DISABLE_VOLTAGE)
+
+    # ------------------------------------------------------------------ cycle
+    def set_target(self, position: float) -> None:
+        """Stage a position set-point (m); :meth:`write` sends it."""
+        counts = round(position * self.counts_per_m)
+        if not _INT32[0] <= counts <= _INT32[1]:
+            raise ValueError(f"{self.name}: target {position!r} m is {counts} counts, outside INT32")
+        self._target_counts = counts
+
+    def write(self) -> None:
+        """Send RPDO1: controlword + target position."""
+        if not self._started:
+            raise DeviceError(f"{self.name}: write() before configure(): RPDO1 is not mapped and the drive "
+                              "is not NMT operational")
+        self._send(self._rpdo_cob, self._pack(self._controlword, self._target_counts))
+
+    def read(self) -> None:
+        """Take the latest TPDO1 (position, velocity estimate, statusword); check the heartbeat."""
+        self._fresh = self._pending
+        if self._pending:
+            self._pending = False
+            pos = self._rx_pos * self._inv_cpm
+            t = self._rx_time
+            if self._have_sample:
+                n = round((t - self._t_sample) / self._period)
+                self._velocity = (pos - self._position) / ((n if n > 1 else 1) * self._period)
+            self._have_sample = True
+            self._position, self._t_sample = pos, t
+            if self._rx_sw != self._statusword:
+                self._set_status(self._rx_sw)
+        if self._hb_timeout and not self._hb_lost:
+            self._check_silence()
+
+    def _set_status(self, sw: int) -> None:
+        old = self._statusword
+        self._statusword = sw
+        self._state = _STATE_BY_BITS[sw & 0x7F]
+        if sw & SW_FAULT and not old & SW_FAULT:
+            self._emit("fault", f"drive entered {self._state} (statusword 0x{sw:04X})", statusword=sw)
+
+    def check_heartbeat(self) -> bool:
+        """True if the drive's heartbeat is alive (or not supervised); reports a loss once."""
+        self.port.poll(0.0)
+        if not self._hb_timeout:
+            return True
+        if not self._hb_lost:
+            self._check_silence()
+        return not self._hb_lost
+
+    def _check_silence(self) -> None:
+        silent = self.port.now() - self._hb.last_time
+        if silent > self._hb_timeout:
+            self._heartbeat_lost()
+        elif silent < 0.0:  # the port's clock got a new time base (the loop started)
+            self._hb.last_time = self.port.now()
+
+    def _heartbeat_lost(self) -> None:
+        self._hb_lost = True
+        silent = self.port.now() - self._hb.last_time
+        self._emit("heartbeat_lost", f"no heartbeat from node {self.node_id} for {silent * 1e3:.0f} ms "
+                                     f"(period {self.heartbeat_ms} ms)", silent_s=silent)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def position(self) -> float:
+        return self._position
+
+    @property
+    def velocity(self) -> float:
+        return self._velocity
+
+    @property
+    def target(self) -> float:
+        return self._target_counts * self._inv_cpm
+
+    @property
+    def statusword(self) -> int:
+        return self._statusword
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    @property
+    def enabled(self) -> bool:
+        return self._state == "OPERATION ENABLED"
+
+    @property
+    def fresh(self) -> bool:
+        """The last :meth:`read` took a new TPDO sample."""
+        return self._fresh
+
+    @property
+    def pending(self) -> bool:
+        """A TPDO arrived that :meth:`read` has not taken yet (the loop waits for it after SYNC)."""
+        return self._pending
+
+    @property
+    def heartbeat_alive(self) -> bool:
+        return not self._hb_lost
+
+    @property
+    def nmt_state(self) -> str:
+        return NMT_STATE_NAMES.get(self._hb.state, "UNKNOWN") if self._hb.state is not None else "UNKNOWN"
+
+    def close(self) -> None:
+        """Disable (best effort: never raises, also on a dead bus) and let go of the port."""
+        try:
+            self.emergency_stop()
+            old = self.sdo.timeout
+            self.sdo.timeout = min(old, 0.1)
+            try:
+                self.disable()
+            finally:
+                self.sdo.timeout = old
+        except Exception:
+            pass
+        for arb, fn in ((self._tpdo_cob, self._on_tpdo),):
+            self.port.unsubscribe(arb, fn)
+        self._hb.close()
+        self._emcy.close()
+        self.sdo.close()

@@ -1,0 +1,84 @@
+"""The emulated linear-axes rig: two Copley drive nodes, a JR3 board node and a participant.
+
+The physics are coupled here and nowhere else: on every SYNC the participant
+pushes on the handle, the two carts move under their drives' position loops
+and that force, and the JR3 measures the force through the sensor (the hand's
+force minus the inertial force of the handle above the sensor, eq. 4.12).
+Each node then answers on the wire exactly as the real device would.
+"""
+
+from __future__ import annotations
+
+from hicdev.emulators.copley import CopleyDriveNode
+from hicdev.emulators.jr3 import Jr3BoardNode
+from hicdev.emulators.node import NodeGroup
+from hicdev.models.cart import CartAxis
+from hicdev.models.hand import PassiveHand
+from hicdev.specs.jr3 import id_map_named
+
+
+def make_participant(cfg, seed: int):
+    """The participant named by the rig file's [emulator.participant] section."""
+    if cfg.model == "hand":
+        return PassiveHand.from_config(cfg)
+    from hicdev.models.participant import ArmParticipant
+
+    return ArmParticipant.from_config(cfg, seed=seed + cfg.seed_offset)
+
+
+class LinearAxesSim(NodeGroup):
+    def __init__(self, config, participant=None):
+        emu = config.emulator
+        self.config = config
+        self.drives = []
+        for i, name in enumerate(("x1", "x2")):
+            ax = config.axes[name]
+            cart = CartAxis(mass=emu.cart_mass[i], viscous=emu.viscous[i], force_limit=emu.force_limit[i])
+            self.drives.append(CopleyDriveNode(ax.node_id, cart, counts_per_m=ax.counts_per_m))
+        j = config.jr3
+        self.jr3 = Jr3BoardNode(
+            j.node_id,
+            full_scales=emu.jr3_full_scales,
+            id_map=id_map_named(j.firmware),
+            noise_std=emu.jr3_noise,
+            seed=emu.seed,
+        )
+        self.participant = participant if participant is not None else make_participant(emu.participant, emu.seed)
+        self.handle_mass = config.admittance.handle_mass
+        self._map = j.axis_map
+        self._sign = j.axis_sign
+        self.hand_force = (0.0, 0.0)
+        self._reset_done = False
+        super().__init__([*self.drives, self.jr3], period=self._period)
+
+    def _period(self) -> float:
+        return self.drives[0].cycle_period_s
+
+    def power_on(self) -> None:
+        for node in self.nodes:
+            node.power_on()
+
+    def handle_state(self):
+        d1, d2 = self.drives
+        return (d1.position, d2.position), (d1.velocity, d2.velocity)
+
+    def advance(self, dt: float) -> None:
+        d1, d2 = self.drives
+        pos, vel = (d1.position, d2.position), (d1.velocity, d2.velocity)
+        if not self._reset_done:
+            self.participant.reset(self.t, pos)
+            self._reset_done = True
+        f = self.participant.step(self.t, dt, pos, vel)
+        self.hand_force = f
+        d1.external_force = f[0]
+        d2.external_force = f[1]
+        d1.advance(dt)
+        d2.advance(dt)
+        # Through the sensor: hand force minus the handle's inertial force.
+        a1 = (d1.velocity - vel[0]) / dt
+        a2 = (d2.velocity - vel[1]) / dt
+        fs = (f[0] - self.handle_mass[0] * a1, f[1] - self.handle_mass[1] * a2)
+        w = self.jr3.applied_wrench
+        w[self._map[0]] = self._sign[0] * fs[0]
+        w[self._map[1]] = self._sign[1] * fs[1]
+        self.jr3.advance(dt)

@@ -1,0 +1,435 @@
+"""The protocol engine: a protocol file run on any rig, trial by trial, recorded and resumable.
+
+:class:`ProtocolApp` is a cycle application of the control loop (lockstep or
+real time). It owns an :class:`~hicdev.controllers.apps.AdmittanceApp` (which
+records /axes, /force and /admittance every cycle) and a
+:class:`~hicdev.experiment.trial.TrialMachine`; each cycle the machine either
+lets the admittance run (with the perturbation force added to its input) or
+gives the drives a position set-point. The engine sees device interfaces and
+the :class:`~hicdev.session.Session` only, never a bus.
+
+:func:`run_protocol` validates everything before any device is enabled,
+expands (or, on resume, reloads) the plan, runs it and closes the session
+cleanly on completion, Ctrl-C or E-stop (the trial in progress is then
+recorded as incomplete). The recording's ``protocol`` metadata holds the
+protocol text, seed, plan, session id and part number; a resumed part is a new
+recording with the same session id and the next part number.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence, TextIO
+
+from hicdev.config import ConfigError, RigConfig
+from hicdev.controllers.perturbation import ForcePerturbation, PositionPerturbation
+from hicdev.experiment import seeds
+from hicdev.experiment.plan import Plan, Trial, expand
+from hicdev.experiment.progress import Progress
+from hicdev.experiment.schema import ProtocolFile, check_against_rig, handle_origin, load_protocol, parse_protocol
+from hicdev.experiment.trial import COMPLETED, TrialMachine
+from hicdev.session import Session, estop_on_signals
+
+PROTOCOL_METADATA = "protocol"
+SUMMARY_METADATA = "protocol_summary"
+
+
+# -- perturbation profiles, precomputed per angle --------------------------------
+def perturbation_profiles(proto: ProtocolFile, cfg: RigConfig, angles) -> dict[float, list]:
+    """Per angle (deg): the per-cycle profile as a list of (component 1, component 2) tuples.
+
+    Force (dynamic): eq. 4.14 with each axis's own admittance M and D. Position
+    (static): the set-point offset in m.
+    """
+    pert, dt = proto.perturbation, cfg.period
+    out = {}
+    for deg in sorted(set(angles)):
+        phi = math.radians(deg)
+        if pert.kind == "force":
+            (m1, m2), (d1, d2) = cfg.admittance.mass, cfg.admittance.damping
+            p1 = ForcePerturbation(pert.amplitude, pert.T_rho1, pert.T_pert, m1, d1, phi, dt).values[:, 0]
+            p2 = ForcePerturbation(pert.amplitude, pert.T_rho1, pert.T_pert, m2, d2, phi, dt).values[:, 1]
+        else:
+            v = PositionPerturbation(pert.amplitude, pert.T_rho1, pert.T_pert, phi, dt).values
+            p1, p2 = v[:, 0], v[:, 1]
+        out[deg] = list(zip(p1.tolist(), p2.tolist()))
+    return out
+
+
+class ProtocolApp:
+    """Runs ``trials`` of ``proto`` on the session's rig; a CycleApp for the ControlLoop."""
+
+    def __init__(self, session: Session, proto: ProtocolFile, trials: Sequence[Trial], *,
+                 origin: tuple[float, float], progress: Progress | None = None):
+        self.session = session
+        self.proto = proto
+        self.trials = list(trials)
+        self.axes = session.rig.axes
+        self.adm_app = session.admittance_app(perturbation=self._perturbation)
+        self.adm_app.active = False
+        self.adm = self.adm_app.adm
+        self.participant = session.rig.participant
+        self.progress = progress
+        angles = [t.angle_deg for t in self.trials if t.angle_deg is not None]
+        profiles = perturbation_profiles(proto, session.config, angles)
+        self.machine = TrialMachine(proto, origin, profiles, session.config.period, self._emit,
+                                    self._instruct, self)
+        self._next = 0
+        self._block = 0
+        self._last_task = None
+        self._cue_refused = False
+        self.started = False
+        self.finished = False
+        self.stopped_at: float | None = None
+        self.outcomes: dict[int, str] = {}
+
+    # -- the CycleApp protocol ------------------------------------------------
+    def positions(self):
+        return self.adm_app.positions()
+
+    def velocities(self):
+        return self.adm_app.velocities()
+
+    def forces(self):
+        return self.adm_app.forces()
+
+    def cycle(self, t: float, stopped: bool) -> None:
+        if stopped:
+            if self.stopped_at is None:
+                self._on_stop(t)
+            self.adm_app.cycle(t, True)
+            return
+        a, b = self.axes
+        m = self.machine
+        if not self.started:
+            self._start(t, a.position, b.position)
+        m.step(t, a.position, b.position, a.velocity, b.velocity)
+        if m.done and not self.finished:
+            self._trial_ended(t)
+        if not m.admittance:
+            a.set_target(m.sp1)
+            b.set_target(m.sp2)
+            a.write()
+            b.write()
+        self.adm_app.cycle(t, False)
+
+    def _perturbation(self, t: float) -> tuple[float, float]:
+        m = self.machine
+        return (m.u1, m.u2)
+
+    # -- the Cart protocol (TrialMachine switches the admittance) ----------------
+    def admittance_on(self, t: float) -> None:
+        m = self.machine
+        self.adm.reset((m.sp1, m.sp2))  # from the held set-point: no step in the command
+        self.adm_app.active = True
+
+    def admittance_off(self, t: float) -> tuple[float, float]:
+        self.adm_app.active = False
+        x = self.adm.x
+        return (x[0], x[1])
+
+    # -- trials ---------------------------------------------------------------
+    def _start(self, t: float, x1: float, x2: float) -> None:
+        self.started = True
+        self.machine.sp1, self.machine.sp2 = x1, x2
+        task = self.proto.task
+        first = self.trials[0].trial if self.trials else None
+        self._emit(t, "protocol.start", {"protocol": self.proto.name, "task": task.kind, "first_trial": first,
+                                         "trials": len(self.trials)})
+        self._instruct({"voluntary_feedback": task.voluntary_feedback})
+        self._begin_next(t)
+
+    def _begin_next(self, t: float) -> None:
+        if self._next >= len(self.trials):
+            self._finish(t)
+            return
+        trial = self.trials[self._next]
+        self._next += 1
+        if trial.block != self._block:
+            self._block = trial.block
+            self._emit(t, "block.start", {"block": trial.block})
+        m = self.machine
+        m.begin(trial, t, (m.sp1, m.sp2))
+
+    def _trial_ended(self, t: float) -> None:
+        trial = self.machine.trial
+        self.outcomes[trial.trial] = COMPLETED
+        if self.progress is not None:
+            self.progress.trial_done(t, True)
+        self._begin_next(t)
+
+    def _finish(self, t: float) -> None:
+        self.finished = True
+        self._instruct({"task": "relax"})
+        self._emit(t, "protocol.end", self.summary())
+
+    def _on_stop(self, t: float) -> None:
+        self.stopped_at = t
+        stop = self.session.safety.stop
+        reason = f"{stop.cause}: {stop.message}" if stop else "stopped"
+        self.abort(t, reason)
+
+    def abort(self, t: float, reason: str) -> None:
+        """End the session's trial in progress as incomplete (safety stop, Ctrl-C, an error)."""
+        m = self.machine
+        if not m.done and m.trial is not None:
+            self.outcomes[m.trial.trial] = "incomplete"
+            m.abort(t, reason)
+            if self.progress is not None:
+                self.progress.trial_done(t, False)
+        if not self.finished:
+            self.adm_app.active = False
+            self._instruct({"task": "relax"})
+            self._emit(t, "protocol.stopped", {"reason": reason, **self.summary()})
+            self.finished = True
+
+    def summary(self) -> dict:
+        done = [n for n, o in self.outcomes.items() if o == COMPLETED]
+        return {"completed": len(done), "incomplete": len(self.outcomes) - len(done),
+                "last_completed": max(done) if done else None,
+                "remaining": len(self.trials) - len(done)}
+
+    # -- events and instructions -------------------------------------------------
+    def _emit(self, t: float, kind: str, fields: dict) -> None:
+        self.session.event(kind, **fields)
+        p = self.progress
+        if p is not None:
+            if kind == "trial.start":
+                p.update(t, trial=fields["trial"], block=fields["block"],
+                         condition=fields["condition"] + (f" {fields['angle_deg']:g} deg"
+                                                          if fields["angle_deg"] is not None else ""))
+            elif kind.startswith("phase."):
+                p.update(t, phase=kind[6:])
+
+    def _instruct(self, instruction: dict) -> None:
+        """Tell the participant (the emulated one, or the operator's log on a real rig)."""
+        task = instruction.get("task")
+        if task is not None:
+            key = (task, instruction.get("target")) if task == "hold" else instruction
+            if key == self._last_task:
+                return  # a person is not told again what they are already doing
+            self._last_task = key
+        self.session.event("participant.instruct", **instruction)
+        if self.participant is None:
+            if "cue" in instruction and self.progress is not None:
+                self.progress.cue(instruction["cue"])
+            return
+        if "cue" not in instruction:
+            self.participant.instruct(dict(instruction))
+            return
+        try:
+            self.participant.instruct(dict(instruction))
+        except ValueError as exc:  # a model that takes no cues: recorded, the protocol goes on
+            if not self._cue_refused:
+                self._cue_refused = True
+                self.session.event("participant.cue_refused", cue=instruction["cue"], message=str(exc))
+
+
+# -- resume --------------------------------------------------------------------
+@dataclass
+class ResumePoint:
+    session_id: str
+    part: int               # the part number of the NEW recording
+    next_trial: int         # 1-based, the first trial not completed
+    plan: Plan
+    seed: int
+    text: str               # the protocol file text of the session
+    previous: str           # the recording resumed from
+    completed: list[int] = field(default_factory=list)
+
+
+def resume_point(metadata: dict, events: list[dict], path: str = "<recording>") -> ResumePoint:
+    """Where a session continues, from a previous part's metadata and events."""
+    md = metadata.get(PROTOCOL_METADATA)
+    if not md:
+        raise ConfigError(f"{path}: cannot resume: the recording has no '{PROTOCOL_METADATA}' metadata "
+                          "(not a protocol session)")
+    try:
+        plan = Plan.from_json(md["plan"])
+        seed, part, first = int(md["seed"]), int(md["part"]), int(md["first_trial"])
+        session_id, text = md["session_id"], md["text"]
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot resume: protocol metadata is incomplete or invalid: {exc}") from None
+    completed = sorted({int(e["trial"]) for e in events
+                        if e.get("kind") == "trial.end" and e.get("outcome") == COMPLETED})
+    done = set(completed)
+    nxt = first
+    while nxt in done:
+        nxt += 1
+    if nxt > len(plan.trials):
+        raise ConfigError(f"{path}: nothing to resume: all {len(plan.trials)} trials of the session are completed")
+    return ResumePoint(session_id, part + 1, nxt, plan, seed, text, str(path), completed)
+
+
+def read_resume_point(path: str | Path) -> ResumePoint:
+    from hicdev.recording.reader import read_recording
+
+    try:
+        rec = read_recording(str(path))
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read the recording to resume: {exc}") from None
+    return resume_point(rec.metadata, rec.events, str(path))
+
+
+# -- running -------------------------------------------------------------------
+@dataclass
+class ProtocolRun:
+    session: Session
+    app: ProtocolApp
+    plan: Plan
+    part: int
+    session_id: str
+    first_trial: int
+    out: str | None
+    wall_s: float
+
+    @property
+    def completed(self) -> bool:
+        return self.app.summary()["remaining"] == 0
+
+
+def prepare(proto: ProtocolFile, cfg: RigConfig, seed: int | None, resume: str | Path | None):
+    """Validate and plan; nothing is opened. Returns (plan, trials to run, seed, part, session id, first, prev)."""
+    check_against_rig(proto, cfg)
+    if resume is None:
+        seed = cfg.emulator.seed if seed is None else seed
+        if seed < 0:
+            raise ConfigError(f"--seed: a session seed must be >= 0, got {seed}")
+        plan = expand(proto, seed)
+        return plan, plan.trials, seed, 1, uuid.uuid4().hex, 1, ""
+    rp = read_resume_point(resume)
+    if rp.text != proto.text:
+        raise ConfigError(f"{proto.source}: this is not the protocol of the session in {resume} (the texts "
+                          "differ); resume with the same protocol file")
+    if seed is not None and seed != rp.seed:
+        raise ConfigError(f"--seed: {seed} differs from the session's seed {rp.seed} in {resume}; "
+                          "leave --seed out to resume")
+    return rp.plan, rp.plan.from_trial(rp.next_trial), rp.seed, rp.part, rp.session_id, rp.next_trial, rp.previous
+
+
+def protocol_metadata(proto: ProtocolFile, plan: Plan, seed: int, part: int, session_id: str,
+                      first_trial: int, previous: str, origin) -> dict[str, str]:
+    return {"name": proto.name, "file": proto.source, "text": proto.text, "task": proto.task.kind,
+            "seed": str(seed), "seed_tree": seeds.SEED_TREE_DOC, "plan": plan.to_json(),
+            "trials": str(len(plan.trials)), "session_id": session_id, "part": str(part),
+            "first_trial": str(first_trial), "previous": previous, "handle_origin": json.dumps(list(origin)),
+            "coordinates": "plan and events in arm coordinates (m): arm = rig + handle_origin"}
+
+
+def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: bool = True,
+                 seed: int | None = None, out: str | Path | None = None, resume: str | Path | None = None,
+                 command: str = "", progress: Progress | None = None, fifo_priority: int = 0,
+                 stop_after_safety: float = 0.1, max_trials: int | None = None,
+                 participant=None) -> ProtocolRun:
+    """Run a protocol (or the rest of a session) on the rig of ``cfg``; returns when it ends.
+
+    Everything that can be refused is refused before the session is built.
+    ``max_trials`` stops after that many trials of this part (tests, dry runs); ``participant``
+    replaces the emulated rig's participant of the rig file (a Participant model).
+    """
+    if not isinstance(proto, ProtocolFile):
+        proto = load_protocol(proto)
+    plan, trials, seed, part, session_id, first, previous = prepare(proto, cfg, seed, resume)
+    if max_trials is not None:
+        trials = trials[:max_trials]
+    if out is not None and resume is not None and Path(out).resolve() == Path(resume).resolve():
+        raise ConfigError(f"--out: {out} is the recording being resumed; write the new part to another file")
+    origin = handle_origin(proto, cfg)
+    md = {PROTOCOL_METADATA: protocol_metadata(proto, plan, seed, part, session_id, first, previous, origin)}
+    sess = Session(cfg, lockstep=lockstep, seed=seeds.emulator_seed(seed, part), out=out,
+                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority, extra_metadata=md,
+                   participant=participant)
+    app = None
+    w0 = time.perf_counter()
+    try:
+        sess.bring_up()
+        app = ProtocolApp(sess, proto, trials, origin=origin, progress=progress)
+        loop = sess.make_loop(app)
+        with estop_on_signals(sess.safety):
+            def until() -> bool:
+                if app.stopped_at is not None:
+                    return loop.t - app.stopped_at >= stop_after_safety
+                return app.finished
+            try:
+                loop.run(until=until)
+            except BaseException as exc:
+                app.abort(loop.t, f"error: {type(exc).__name__}: {exc}")
+                raise
+    finally:
+        if app is not None and sess.recorder is not None:
+            sess.recorder.add_metadata(SUMMARY_METADATA, {k: "" if v is None else str(v)
+                                                          for k, v in app.summary().items()})
+        if progress is not None:
+            progress.close()
+        sess.close()
+    return ProtocolRun(sess, app, plan, part, session_id, first, None if out is None else str(out),
+                       time.perf_counter() - w0)
+
+
+def _default_out(proto: ProtocolFile, seed: int | None, resume: str | None) -> str:
+    if resume:
+        p = Path(resume)
+        return str(p.with_name(f"{p.stem}-resumed-{time.strftime('%Y%m%d-%H%M%S')}.mcap"))
+    stem = Path(proto.source).stem or proto.name
+    return f"{stem}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+
+
+def format_summary(run: ProtocolRun, rig_file: str, protocol_file: str) -> list[str]:
+    s = run.app.summary() if run.app else {"completed": 0, "incomplete": 0, "remaining": len(run.plan.trials)}
+    loop = run.session.loop
+    st = loop.stats if loop else None
+    perturbed = sum(1 for n, o in run.app.outcomes.items() if o == COMPLETED
+                    and run.plan.trials[n - 1].perturbed) if run.app else 0
+    lines = [f"{run.plan.protocol} (session {run.session_id[:8]}, part {run.part}, seed {run.plan.seed}): "
+             f"{s['completed']} trials completed ({perturbed} perturbed), {s['incomplete']} incomplete, "
+             f"{s['remaining']} of {len(run.plan.trials) - run.first_trial + 1} remaining"]
+    if st:
+        lines.append(f"{st.sim_s:.1f} s of control time in {st.wall_s:.1f} s wall "
+                     f"({st.realtime_factor:.1f}x real time), late answers {st.late_answers}")
+    stop = run.session.safety.stop
+    if stop:
+        lines.append(f"SAFETY STOP at t = {stop.time:.3f} s: {stop.cause}: {stop.message}")
+    if run.out:
+        lines.append(f"recording: {run.out}")
+        if s["remaining"]:
+            lines.append(f"resume with: hicdev run {protocol_file} --rig {rig_file} --resume {run.out}")
+    return lines
+
+
+def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | None, out: str | None,
+                     resume: str | None, command: str, stream: TextIO | None = None) -> ProtocolRun:
+    """``hicdev run PROTOCOL --rig FILE ...``: progress on stderr, a final summary, exit 1 if incomplete."""
+    import click
+
+    from hicdev.devices import DeviceError
+
+    stream = stream if stream is not None else sys.stderr
+    try:
+        proto = load_protocol(path)
+        if out is None:
+            out = _default_out(proto, cfg.emulator.seed if seed is None else seed, resume)
+        total = len(expand(proto, 0).trials)
+        progress = Progress(proto.name, total, stream=stream)
+        progress.blocks = proto.task.blocks if proto.task.kind == "dynamic" else len(proto.task.positions)
+        run = run_protocol(proto, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume,
+                           command=command, progress=progress)
+    except ConfigError as exc:
+        raise click.ClickException(str(exc)) from None
+    except DeviceError as exc:
+        raise click.ClickException(f"rig bring-up failed: {exc}") from None
+    for line in format_summary(run, cfg.source, path):
+        click.echo(line, err=True)
+    if not run.completed:
+        sys.exit(1)
+    return run
+
+
+__all__ = ["ProtocolApp", "ProtocolRun", "ResumePoint", "format_summary", "parse_protocol",
+           "perturbation_profiles", "prepare", "read_resume_point", "resume_point", "run_protocol",
+           "run_protocol_cli"]

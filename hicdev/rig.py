@@ -1,0 +1,114 @@
+"""The composition root: a rig file becomes a bus, drivers and, for an emulated rig, emulators.
+
+This and the CLI are the only places that know both sides of the wire. The
+drivers it builds talk to whatever answers on the bus: the emulators started
+here (``emulated = true``), an emulator in another process, or the real rig.
+"""
+
+from __future__ import annotations
+
+from hicdev.config import RigConfig
+from hicdev.devices import DeviceEvent
+from hicdev.drivers.cia402 import CiA402Drive
+from hicdev.drivers.jr3 import Jr3Sensor
+from hicdev.specs.jr3 import id_map_named
+from hicdev.wire.bus import open_bus, parse_bus
+from hicdev.wire.port import CanPort
+
+
+class EmulatedRig:
+    """The emulators of a rig file served on a bus: in-process lockstep, or a thread."""
+
+    def __init__(self, config: RigConfig, bus_url: str | None = None, lockstep: bool = False,
+                 participant=None, start_thread: bool = True):
+        from hicdev.emulators.linear_axes import LinearAxesSim
+        from hicdev.emulators.node import LockstepHost, ThreadedHost
+
+        url = bus_url or config.rig.bus
+        self.sim = LinearAxesSim(config, participant)
+        hub = lockstep and parse_bus(url).interface in ("virtual", "hicdev-lockstep")
+        bus = open_bus(url, lockstep=hub)
+        if hub:
+            self.host = LockstepHost(bus, self.sim)
+        else:
+            self.host = ThreadedHost(bus, self.sim, lockstep=lockstep)
+            if start_thread:
+                self.host.start()
+        self.sim.power_on()
+
+    def close(self) -> None:
+        self.host.close()
+
+
+class LinearAxesRig:
+    """Drivers of the linear-axes rig on one port; ``axes`` = [x1, x2], ``force`` = the JR3."""
+
+    def __init__(self, config: RigConfig, lockstep: bool = False, participant=None,
+                 emulate: bool | None = None):
+        self.config = config
+        self.lockstep = lockstep
+        self.emulate = config.rig.emulated if emulate is None else emulate
+        self.events: list[DeviceEvent] = []
+        self.event_sinks: list = []
+        self.emulator: EmulatedRig | None = None
+        spec = parse_bus(config.rig.bus)
+        hub = lockstep and self.emulate and spec.interface == "virtual"
+        self.port = CanPort(open_bus(spec, lockstep=hub))
+        try:
+            if self.emulate:
+                self.emulator = EmulatedRig(config, lockstep=lockstep, participant=participant)
+            self.axes = [
+                CiA402Drive(self.port, config.axes[name].node_id, name,
+                            counts_per_m=config.axes[name].counts_per_m * config.axes[name].sign,
+                            cycle_period_us=config.rig.period_us, heartbeat_ms=config.rig.heartbeat_ms,
+                            following_error_m=config.axes[name].following_error_m,
+                            quick_stop_decel=config.axes[name].quick_stop_decel,
+                            events=self._event)
+                for name in ("x1", "x2")
+            ]
+            j = config.jr3
+            self.force = Jr3Sensor(self.port, j.node_id, "jr3",
+                                   id_map=id_map_named(j.firmware),
+                                   cutoff_hz=j.cutoff_hz, events=self._event)
+        except Exception:
+            self.close()
+            raise
+        self._map = j.axis_map
+        self._sign = j.axis_sign
+
+    @property
+    def devices(self) -> list:
+        return [*self.axes, self.force]
+
+    @property
+    def participant(self):
+        return self.emulator.sim.participant if self.emulator else None
+
+    def _event(self, ev: DeviceEvent) -> None:
+        self.events.append(ev)
+        for sink in self.event_sinks:
+            sink(ev)
+
+    def bring_up(self, find_timeout: float = 3.0) -> None:
+        """Find, configure and enable every device; raises DeviceError naming what failed."""
+        for axis in self.axes:
+            axis.find(find_timeout)
+            axis.configure()
+        self.force.start()
+        for axis in self.axes:
+            axis.enable()
+
+    def interaction_force(self) -> tuple[float, float]:
+        w = self.force.values
+        return (self._sign[0] * w[self._map[0]], self._sign[1] * w[self._map[1]])
+
+    def close(self) -> None:
+        for axis in getattr(self, "axes", []):
+            try:
+                axis.close()
+            except Exception:
+                pass
+        if self.emulator is not None:
+            self.emulator.close()
+            self.emulator = None
+        self.port.close()

@@ -1,0 +1,158 @@
+"""A session on a rig: the rig, a recording, the safety supervisor and the loop, wired once.
+
+The CLI, the benchmarks, the experiment engine and the tests all build runs
+through :class:`Session`, so a run on the emulated rig and one on the real rig
+differ only in the rig file.
+"""
+
+from __future__ import annotations
+
+import platform
+import signal
+import sys
+import threading
+from contextlib import contextmanager
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+from hicdev.config import RigConfig
+from hicdev.controllers.admittance import Admittance
+from hicdev.controllers.apps import AdmittanceApp
+from hicdev.controllers.loop import ControlLoop, LockstepClock, RealTimeClock
+from hicdev.controllers.safety import SafetySupervisor
+from hicdev.rig import LinearAxesRig
+
+
+def software_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("hicdev", "python-can", "canopen", "cantools", "numpy", "scipy", "mcap"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+class Session:
+    def __init__(self, config: RigConfig, *, lockstep: bool = True, seed: int | None = None,
+                 out: str | Path | None = None, participant=None, command: str = "",
+                 fifo_priority: int = 0, extra_metadata: dict | None = None, recorder=None):
+        if seed is not None:
+            config = config.model_copy(update={"emulator": config.emulator.model_copy(update={"seed": seed})})
+        self.config = config
+        self.lockstep = lockstep
+        self.seed = config.emulator.seed
+        self.recorder = recorder
+        if self.recorder is None and out is not None:
+            from hicdev.recording import Recorder
+
+            self.recorder = Recorder(str(out), metadata=self._metadata(command, extra_metadata))
+        self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
+        rec = self.recorder
+        if rec is not None:
+            self.rig.port.taps.append(rec.frame)
+        lim = config.limits
+        self.safety = SafetySupervisor(self.rig.axes, lim.workspace, lim.max_force, lim.max_velocity,
+                                       on_event=self._event)
+        self.rig.event_sinks.append(self.safety.device_event)
+        period = config.period
+        self.clock = LockstepClock(period) if lockstep else RealTimeClock(period, fifo_priority=fifo_priority)
+        self.loop: ControlLoop | None = None
+
+    def _metadata(self, command: str, extra: dict | None) -> dict:
+        cfg = self.config
+        md = {
+            "rig": {"file": cfg.source, "text": cfg.text, "name": cfg.rig.name, "bus": cfg.rig.bus,
+                    "emulated": str(cfg.rig.emulated).lower()},
+            "run": {"seed": str(cfg.emulator.seed), "lockstep": str(self.lockstep).lower(),
+                    "period_us": str(cfg.rig.period_us), "command": command},
+            "versions": software_versions(),
+        }
+        md.update(extra or {})
+        return md
+
+    def _event(self, t: float, kind: str, fields: dict) -> None:
+        if self.recorder is not None:
+            self.recorder.event(t, kind, **{k: v for k, v in fields.items()})
+
+    def event(self, kind: str, **fields) -> None:
+        self._event(self.loop.t if self.loop else 0.0, kind, fields)
+
+    # -- life cycle ------------------------------------------------------
+    def bring_up(self) -> None:
+        self.rig.bring_up()
+        self.event("rig.enabled", axes=",".join(a.name for a in self.rig.axes))
+
+    def make_loop(self, app) -> ControlLoop:
+        on_end = self.recorder.tick if self.recorder is not None else None
+        self.loop = ControlLoop(self.rig.port, self.rig.devices, self.safety, app, self.clock, on_cycle_end=on_end)
+        return self.loop
+
+    def admittance_app(self, perturbation=None) -> AdmittanceApp:
+        a = self.config.admittance
+        adm = Admittance(a.mass, a.damping, a.handle_mass, self.config.period)
+        app = AdmittanceApp(self.rig.axes, self.rig.interaction_force, adm, self.recorder,
+                            perturbation=perturbation, wrench=lambda: self.rig.force.values)
+        return app
+
+    def close(self) -> None:
+        t = self.loop.t if self.loop else 0.0
+        try:
+            self.rig.close()
+            self._event(t, "rig.disabled", {})
+        finally:
+            if self.recorder is not None:
+                self.recorder.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@contextmanager
+def estop_on_signals(safety: SafetySupervisor):
+    """SIGINT and SIGTERM become an E-stop: the loop stops the rig in the next cycle."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {}
+
+    def handler(signum, frame):
+        safety.estop(f"signal {signal.Signals(signum).name}")
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        old[sig] = signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True, seed: int | None = None,
+                   out=None, participant=None, command: str = "", fifo_priority: int = 0,
+                   stop_after_safety: float = 0.1):
+    """An admittance session: bring up, run ``duration`` s (or until a stop), close. Returns the session."""
+    sess = Session(config, lockstep=lockstep, seed=seed, out=out, participant=participant,
+                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority)
+    try:
+        sess.bring_up()
+        app = sess.admittance_app()
+        app.start()
+        loop = sess.make_loop(app)
+        with estop_on_signals(sess.safety):
+            stop_at = []
+
+            def until():
+                if sess.safety.stopped:
+                    if not stop_at:
+                        stop_at.append(loop.t)
+                    return loop.t - stop_at[0] >= stop_after_safety
+                return False
+
+            loop.run(duration, until=until)
+    finally:
+        sess.close()
+    return sess
