@@ -490,3 +490,17 @@ def test_session_analyses_refuse_bad_input(dynamic_session):
     short = [Trial(t.t, t.x, True, t.n - 50, u_int=np.zeros_like(t.x)) for t in dynamic_session.trials[:3]]
     with pytest.raises(ValueError, match="estimation interval needs 401"):
         analyze_static(short, ARM, M_HANDLE, cutoff_hz=[2.0, 2.0])
+
+
+def test_report_plots_are_written_as_png(dynamic_session, tmp_path):
+    from hicdev.analysis.plots import ellipse_points, write_report_plots
+
+    result = analyze_dynamic(dynamic_session.trials, PI, ARM, M_ADM, D_ADM, M_HANDLE, methods=("FJI",))
+    paths = write_report_plots(tmp_path / "report", result.esd, result.cutoff_hz, PI, result.D_q, result.K_q,
+                               ARM, STATIC_POSITIONS)
+    assert [p.name for p in paths] == ["jerk_esd.png", "endpoint_ellipses.png"]
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
+    # The ellipse of diag(3, 1) reaches 3 along x1 and 1 along x2.
+    outline = ellipse_points(np.diag([3.0, 1.0]))
+    assert np.abs(outline[:, 0]).max() == pytest.approx(3.0) and np.abs(outline[:, 1]).max() == pytest.approx(1.0, 1e-3)
