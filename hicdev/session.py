@@ -11,6 +11,7 @@ import platform
 import signal
 import sys
 import threading
+import time
 from contextlib import contextmanager
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -36,7 +37,8 @@ def software_versions() -> dict[str, str]:
 class Session:
     def __init__(self, config: RigConfig, *, lockstep: bool = True, seed: int | None = None,
                  out: str | Path | None = None, participant=None, command: str = "",
-                 fifo_priority: int = 0, extra_metadata: dict | None = None, recorder=None):
+                 fifo_priority: int = 0, extra_metadata: dict | None = None, recorder=None,
+                 background_recorder: bool = True):
         if seed is not None:
             config = config.model_copy(update={"emulator": config.emulator.model_copy(update={"seed": seed})})
         self.config = config
@@ -44,10 +46,20 @@ class Session:
         self.seed = config.emulator.seed
         self.recorder = recorder
         if self.recorder is None and out is not None:
+            # Encoding and writing in a child process keeps them off the control thread.
             from hicdev.recording import Recorder
+            from hicdev.recording.background import BackgroundRecorder
 
-            self.recorder = Recorder(str(out), metadata=self._metadata(command, extra_metadata))
+            make = BackgroundRecorder if background_recorder else Recorder
+            self.recorder = make(str(out), metadata=self._metadata(command, extra_metadata))
         self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
+        # Control time during bring-up: 0 in lockstep (deterministic recordings),
+        # seconds since the session started in real time.
+        if lockstep:
+            self.rig.port.now = lambda: 0.0
+        else:
+            t0 = time.monotonic()
+            self.rig.port.now = lambda: time.monotonic() - t0
         rec = self.recorder
         if rec is not None:
             self.rig.port.taps.append(rec.frame)

@@ -137,7 +137,9 @@ class ControlLoop:
         self.clock = clock
         self.on_cycle_end = on_cycle_end
         self.max_missed = max_missed  # consecutive cycles without an answer before a stop
-        self.t = 0.0
+        # Control time goes on from the port's clock (bring-up), one period per cycle.
+        self.t_start = port.now()
+        self.t = self.t_start
         self.k = 0
         port.now = self._now
         self._missed = 0
@@ -168,7 +170,7 @@ class ControlLoop:
 
     def step(self) -> None:
         """One cycle."""
-        self.t = self.clock.wait(self.k)
+        self.t = self.t_start + self.clock.wait(self.k)
         self.port.send(SYNC_ID, b"")
         answered = self._wait_answers()
         for d in self.devices:

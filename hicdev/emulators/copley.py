@@ -793,16 +793,26 @@ class CopleyDriveNode(SyncedNode):
         vff = dx / dt
         kp, kd, limit = self.kp, self.kd, cart.force_limit
         sat = self._sat_time
-        step = cart.step
         inv_n = 1.0 / n
+        # CartAxis.step inlined: this loop runs 4 times per cycle per axis.
+        x, v = cart.position, cart.velocity
+        b, inv_m = cart.viscous, cart._inv_mass
         xd = x0
+        f = 0.0
         for i in range(1, n + 1):
             xd = x0 + dx * (i * inv_n)
-            f = step(h, kp * (xd - cart.position) + kd * (vff - cart.velocity), fext)
-            if f >= limit or f <= -limit:
+            f = kp * (xd - x) + kd * (vff - v)
+            if f >= limit:
+                f = limit
+                sat += h
+            elif f <= -limit:
+                f = -limit
                 sat += h
             else:
                 sat = 0.0
+            v += h * (f + fext - b * v) * inv_m
+            x += h * v
+        cart.position, cart.velocity, cart.motor_force = x, v, f
         self._demand = xd
         self._x_prev = self._x_target
         self._sat_time = sat

@@ -27,10 +27,10 @@ full-scale queries.
 
 from __future__ import annotations
 
-import random
 from typing import Sequence
 
 import can
+import numpy as np
 
 from hicdev.emulators.node import SyncedNode
 from hicdev.specs import jr3 as spec
@@ -74,7 +74,9 @@ class Jr3BoardNode(SyncedNode):
             raise ValueError(f"JR3 noise std must be >= 0 (got forces {noise_std} N, moments {moment_noise_std} N m)")
         self.sensor_connected = sensor_connected
         self.applied_wrench: list[float] = [0.0] * 6  # N, N m; set by the rig before advance()
-        self._rng = random.Random(seed)
+        self._np_rng = np.random.default_rng(seed)
+        self._noise_blk: list[float] = []
+        self._noise_i = 0
         fs = self.full_scales
         self._counts_per_unit = tuple([_FS / fs[i] for i in range(3)] + [_FS * 10 / fs[i] for i in range(3, 6)])
         self._noise_std = (float(noise_std),) * 3 + (float(moment_noise_std),) * 3  # N, N m
@@ -240,20 +242,29 @@ class Jr3BoardNode(SyncedNode):
             self._publish()
             self._next_due = now + self._async_period  # the firmware waits a period after each send
 
+    def _draw_noise(self) -> list[float]:
+        """Standard normal draws for 1024 samples at once (one numpy call, not 6 per sample)."""
+        return self._np_rng.standard_normal(6 * 1024).tolist()
+
     def _counts(self) -> tuple[int, ...]:
         """The six counts of the current sample (unrolled: this runs once per sample)."""
         y0, y1, y2, y3, y4, y5 = self._filtered
         k0, k1, k2, k3, k4, k5 = self._counts_per_unit
         o0, o1, o2, o3, o4, o5 = self._offsets
         if self._noisy:
-            g = self._rng.gauss
+            i = self._noise_i
+            blk = self._noise_blk
+            if i + 6 > len(blk):
+                blk = self._noise_blk = self._draw_noise()
+                i = 0
             s0, s1, s2, s3, s4, s5 = self._noise_std
-            y0 += g(0.0, s0)
-            y1 += g(0.0, s1)
-            y2 += g(0.0, s2)
-            y3 += g(0.0, s3)
-            y4 += g(0.0, s4)
-            y5 += g(0.0, s5)
+            y0 += s0 * blk[i]
+            y1 += s1 * blk[i + 1]
+            y2 += s2 * blk[i + 2]
+            y3 += s3 * blk[i + 3]
+            y4 += s4 * blk[i + 4]
+            y5 += s5 * blk[i + 5]
+            self._noise_i = i + 6
         c = (round(y0 * k0 - o0), round(y1 * k1 - o1), round(y2 * k2 - o2),
              round(y3 * k3 - o3), round(y4 * k4 - o4), round(y5 * k5 - o5))
         if -_FS <= min(c) and max(c) <= _FS:

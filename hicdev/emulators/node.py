@@ -20,6 +20,8 @@ from typing import Callable, Protocol
 
 import can
 
+from hicdev.wire.frames import data_frame
+
 SYNC_ID = 0x080
 
 
@@ -54,10 +56,10 @@ class Simulation(Protocol):
 
 
 def _sender(bus: can.BusABC) -> Callable[[int, bytes], None]:
-    Message = can.Message
+    bus_send = bus.send
 
     def send(arb_id: int, data: bytes = b"") -> None:
-        bus.send(Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+        bus_send(data_frame(arb_id, data))
 
     return send
 

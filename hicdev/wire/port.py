@@ -18,6 +18,8 @@ from typing import Callable
 
 import can
 
+from hicdev.wire.frames import data_frame
+
 Handler = Callable[[can.Message], None]
 Tap = Callable[[float, int, bytes, bool], None]  # (time, arbitration id, data, received?)
 
@@ -47,10 +49,14 @@ class CanPort:
 
     # -- sending -------------------------------------------------------
     def send(self, arb_id: int, data: bytes | bytearray = b"") -> None:
-        msg = can.Message(arbitration_id=arb_id, data=data, is_extended_id=False)
-        t = self.now()
-        for tap in self.taps:
-            tap(t, arb_id, bytes(data), False)
+        if not 0 <= arb_id <= 0x7FF or len(data) > 8:
+            raise ValueError(f"not a standard CAN data frame: id 0x{arb_id:X}, {len(data)} bytes")
+        msg = data_frame(arb_id, data)
+        if self.taps:
+            t = self.now()
+            data = bytes(data)
+            for tap in self.taps:
+                tap(t, arb_id, data, False)
         try:
             self.bus.send(msg)
         except can.CanError as exc:

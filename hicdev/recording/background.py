@@ -1,0 +1,225 @@
+"""A recorder whose encoding and file writing run in a child process.
+
+The control loop's side of :class:`BackgroundRecorder` only appends to lists,
+like :class:`~hicdev.recording.writer.Recorder`. Every ``flush_interval`` of
+data time it pickles what it has collected into a pipe. A child process holds
+the real ``Recorder`` and does the JSON encoding, compression and writing on
+the other core. On a 2-core machine this takes roughly 15 us per 1 kHz cycle
+out of the control thread.
+
+The file is byte-for-byte what ``Recorder`` writes from the same calls, so a
+lockstep run stays bit-identical. If the controller process is killed, the
+child sees the pipe close and finishes the file properly, losing only what the
+controller had not yet sent (at most ``flush_interval``). If the child fails
+(a full disk, for example), the next ``tick`` or ``close`` raises
+:class:`RecordingError` with the child's reason. The session then stops the
+rig.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import resource
+from pathlib import Path
+from typing import Any, Sequence
+
+from hicdev.recording.writer import Recorder, _check_metadata, _event_json, _ns
+
+
+class RecordingError(RuntimeError):
+    """The recording could not be written; the message says why."""
+
+
+class _Channel:
+    __slots__ = ("topic", "fields", "_ts", "_rows", "write_t", "write_v")
+
+    def __init__(self, topic: str, fields: tuple[str, ...]):
+        self.topic = topic
+        self.fields = fields
+        self._reset()
+
+    def _reset(self) -> None:
+        self._ts: list[float] = []
+        self._rows: list[tuple] = []
+        self.write_t = self._ts.append
+        self.write_v = self._rows.append
+
+    def write(self, t: float, values: Sequence[Any]) -> None:
+        self.write_t(t)
+        self.write_v(tuple(values))
+
+
+def _serve(conn, path: str, kwargs: dict) -> None:
+    """The child: replay the parent's batches into a real Recorder."""
+    rec = None
+    channels: dict[str, Any] = {}
+    try:
+        rec = Recorder(path, **kwargs)
+        conn.send(("ok", None))
+        while True:
+            try:
+                msg = conn.recv()
+            except EOFError:  # the controller died: finish what we have
+                break
+            op = msg[0]
+            if op == "batch":
+                _, t, frames, batches, events = msg
+                rec._frames.extend(frames)
+                for topic, ts, rows in batches:
+                    ch = channels[topic]
+                    ch._ts.extend(ts)
+                    ch._rows.extend(rows)
+                rec._events.extend(events)
+                rec.flush(t)
+            elif op == "channel":
+                _, topic, fields, description, digits = msg
+                try:
+                    channels[topic] = rec.define_channel(topic, fields, description, digits=digits)
+                    conn.send(("ok", None))
+                except (ValueError, TypeError) as exc:
+                    conn.send(("refused", str(exc)))
+            elif op == "metadata":
+                rec.add_metadata(msg[1], msg[2])
+            elif op == "close":
+                break
+        rec.close()
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        try:
+            conn.send(("closed", ru.ru_utime + ru.ru_stime))
+        except (BrokenPipeError, OSError):
+            pass
+    except BaseException as exc:  # reported to the parent, which stops the rig
+        try:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        except (BrokenPipeError, OSError):
+            pass
+        if rec is not None:
+            try:
+                rec.close()
+            except BaseException:
+                pass
+
+
+class BackgroundRecorder:
+    """The :class:`~hicdev.recording.writer.Recorder` API, with the writing done in a child process."""
+
+    def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
+                 flush_interval: float = 0.05, deterministic: bool = True, compression: str = "zstd",
+                 digits: int = 12):
+        self.path = Path(path)
+        self.flush_interval = float(flush_interval)
+        self.child_cpu_s = 0.0
+        ctx = mp.get_context("spawn")  # the parent has threads; fork would copy their locks
+        self._conn, child_end = ctx.Pipe()
+        kwargs = dict(metadata=metadata, flush_interval=flush_interval, deterministic=deterministic,
+                      compression=compression, digits=digits)
+        self._proc = ctx.Process(target=_serve, args=(child_end, os.fspath(path), kwargs),
+                                 name="hicdev-recorder", daemon=True)
+        self._proc.start()
+        child_end.close()
+        self._frames: list[tuple] = []
+        self.frame_append = self._frames.append
+        self._events: list[tuple[int, bytes]] = []
+        self._channels: dict[str, _Channel] = {}
+        self._last_flush = float("-inf")
+        self.closed = False
+        self._expect("ok", f"cannot start the recording {path}")
+
+    # -- replies from the child ------------------------------------------
+    def _expect(self, want: str, context: str, timeout: float = 30.0):
+        if not self._conn.poll(timeout):
+            raise RecordingError(f"{context}: the recorder process did not answer within {timeout:.0f} s")
+        try:
+            kind, value = self._conn.recv()
+        except EOFError:
+            raise RecordingError(f"{context}: the recorder process ended unexpectedly") from None
+        if kind == "error":
+            raise RecordingError(f"{context}: {value}")
+        if kind != want:
+            raise RecordingError(f"{context}: {value}")
+        return value
+
+    def _check_child(self) -> None:
+        if self._conn.poll():
+            kind, value = self._conn.recv()
+            if kind == "error":
+                raise RecordingError(f"recording {self.path}: {value}")
+
+    def _send(self, msg) -> None:
+        try:
+            self._conn.send(msg)
+        except (BrokenPipeError, OSError) as exc:
+            self._check_child()
+            raise RecordingError(f"recording {self.path}: the recorder process is gone ({exc})") from None
+
+    # -- the Recorder API ------------------------------------------------
+    def frame(self, t: float, arb_id: int, data: bytes, received: bool) -> None:
+        self.frame_append((t, arb_id, data, received))
+
+    def define_channel(self, topic: str, fields: dict[str, str], description: str = "", *,
+                       digits: int | None = None) -> _Channel:
+        self._check_open()
+        self._send(("channel", topic, dict(fields), description, digits))
+        self._expect("ok", f"channel {topic}")
+        ch = self._channels[topic] = _Channel(topic, tuple(fields))
+        return ch
+
+    def event(self, t: float, kind: str, **fields: Any) -> None:
+        self._check_open()
+        if not isinstance(kind, str) or not kind:
+            raise ValueError(f"event kind must be a non-empty str, got {kind!r}")
+        try:
+            payload = _event_json(kind, fields)
+        except TypeError as exc:
+            raise TypeError(f"event {kind!r}: {exc}") from None
+        self._events.append((_ns(t), payload))
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        self._check_open()
+        _check_metadata(name, values)
+        self._send(("metadata", name, dict(values)))
+
+    def tick(self, t: float) -> None:
+        if t - self._last_flush >= self.flush_interval:
+            self.flush(t)
+
+    def flush(self, t: float | None = None) -> None:
+        self._check_open()
+        if t is not None:
+            self._last_flush = t
+        batches = []
+        for ch in self._channels.values():
+            if ch._ts:
+                batches.append((ch.topic, ch._ts, ch._rows))
+                ch._reset()
+        frames, self._frames = self._frames, []
+        self.frame_append = self._frames.append
+        events, self._events = self._events, []
+        self._send(("batch", t, frames, batches, events))
+        self._check_child()
+
+    def close(self) -> None:
+        """Flush, let the child finish the file, wait for it. Idempotent; raises RecordingError on failure."""
+        if self.closed:
+            return
+        try:
+            self.flush()
+            self._send(("close",))
+            self.child_cpu_s = self._expect("closed", f"closing the recording {self.path}", timeout=120.0)
+        finally:
+            self.closed = True
+            self._proc.join(10)
+            if self._proc.is_alive():
+                self._proc.kill()
+            self._conn.close()
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise RuntimeError(f"recording {self.path} is closed")
+
+    def __enter__(self) -> "BackgroundRecorder":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

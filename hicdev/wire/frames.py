@@ -1,0 +1,33 @@
+"""Building ``can.Message`` objects on the hot path.
+
+``can.Message(...)`` validates its arguments on every call (about 0.8 us
+here). The frames our own code builds are standard 11-bit data frames of at
+most 8 bytes whose IDs and lengths are checked where they are defined, so
+:func:`data_frame` fills the same slots without the checks (about 0.3 us).
+The result is an ordinary ``can.Message``.
+"""
+
+from __future__ import annotations
+
+import can
+
+_new = object.__new__
+_Message = can.Message
+
+
+def data_frame(arb_id: int, data: bytes | bytearray = b"") -> can.Message:
+    """A standard data frame; ``arb_id`` must be 0..0x7FF and ``data`` at most 8 bytes."""
+    m = _new(_Message)
+    m.timestamp = 0.0
+    m.arbitration_id = arb_id
+    m.is_extended_id = False
+    m.is_remote_frame = False
+    m.is_error_frame = False
+    m.channel = None
+    m.dlc = len(data)
+    m.data = bytearray(data)
+    m.is_fd = False
+    m.is_rx = True
+    m.bitrate_switch = False
+    m.error_state_indicator = False
+    return m
