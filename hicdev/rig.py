@@ -16,6 +16,14 @@ from hicdev.wire.bus import open_bus, parse_bus
 from hicdev.wire.port import CanPort
 
 
+DRIVE_LIMIT_MARGIN = 0.005  # m beyond the supervised workspace: the drives' own software limits
+
+
+def _backstop(workspace_range) -> tuple[float, float]:
+    lo, hi = workspace_range
+    return (lo - DRIVE_LIMIT_MARGIN, hi + DRIVE_LIMIT_MARGIN)
+
+
 class EmulatedRig:
     """The emulators of a rig file served on a bus: in-process lockstep, or a thread."""
 
@@ -63,8 +71,9 @@ class LinearAxesRig:
                             cycle_period_us=config.rig.period_us, heartbeat_ms=config.rig.heartbeat_ms,
                             following_error_m=config.axes[name].following_error_m,
                             quick_stop_decel=config.axes[name].quick_stop_decel,
+                            position_limits=_backstop(config.limits.workspace[i]),
                             events=self._event)
-                for name in ("x1", "x2")
+                for i, name in enumerate(("x1", "x2"))
             ]
             j = config.jr3
             self.force = Jr3Sensor(self.port, j.node_id, "jr3",

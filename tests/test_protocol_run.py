@@ -396,3 +396,25 @@ def test_cli_refuses_an_invalid_protocol_naming_file_field_and_reason(tmp_path):
     assert res.exit_code != 0
     assert f"{bad}: perturbation.angles_deg: the angle set is empty" in res.output
     assert not (tmp_path / "never.mcap").exists()
+
+
+def test_resume_point_of_a_killed_part_continues_at_its_first_unfinished_trial():
+    from hicdev.experiment.engine import protocol_metadata, resume_point
+    from hicdev.experiment.schema import load_protocol
+
+    proto = load_protocol(ROOT / "protocols" / "dynamic_reaching.toml")
+    plan = expand(proto, 9)
+
+    def part(n, first, done, started):
+        md = {"protocol": protocol_metadata(proto, plan, 9, n, "abc", first, "", ORIGIN)}
+        events = [{"t": 0.0, "kind": "trial.end", "trial": k, "outcome": "completed"} for k in done]
+        events.append({"t": 1.0, "kind": "trial.start", "trial": started})  # killed: no trial.end
+        return md, events
+
+    rp = resume_point(*part(1, 1, range(1, 38), 38), "s1.mcap")
+    assert (rp.next_trial, rp.part, rp.session_id, rp.seed, rp.previous) == (38, 2, "abc", 9, "s1.mcap")
+    assert rp.plan.from_trial(rp.next_trial) == expand(proto, 9).trials[37:]
+    rp = resume_point(*part(2, 38, range(38, 51), 51), "s2.mcap")
+    assert (rp.next_trial, rp.part) == (51, 3)
+    with pytest.raises(ConfigError, match="not a protocol session"):
+        resume_point({"run": {}}, [], "x.mcap")

@@ -129,14 +129,19 @@ class ControlLoop:
     """Runs cycles of SYNC, read, check, compute, write over one port."""
 
     def __init__(self, port: CanPort, devices: list, safety, app: CycleApp, clock,
-                 on_cycle_end: Callable[[float], None] | None = None, max_missed: int = 3):
+                 on_cycle_end: Callable[[float], None] | None = None, max_missed: int | None = None):
         self.port = port
         self.devices = devices
         self.safety = safety
         self.app = app
         self.clock = clock
         self.on_cycle_end = on_cycle_end
-        self.max_missed = max_missed  # consecutive cycles without an answer before a stop
+        # Consecutive cycles without an answer before a stop. In lockstep each miss
+        # already waited seconds; in real time a GIL hand-off or a VM stall can
+        # delay one answer, so allow about 50 ms.
+        if max_missed is None:
+            max_missed = 1 if clock.lockstep else max(3, int(round(0.05 / clock.period)))
+        self.max_missed = max_missed
         # Control time goes on from the port's clock (bring-up), one period per cycle.
         self.t_start = port.now()
         self.t = self.t_start
@@ -159,6 +164,8 @@ class ControlLoop:
         port.poll(0.0)
         if self._all_fresh():
             return True
+        if self.safety.stopped and self._missed:
+            return False  # stopped with a silent device: do not wait a timeout every cycle
         deadline = self.clock.answer_deadline(self.k)
         while True:
             left = deadline - time.monotonic()

@@ -91,7 +91,7 @@ class CiA402Drive:
         (0x1000, 0): "r", (0x1001, 0): "r", (0x2183, 0): "r", (0x6041, 0): "r", (0x6061, 0): "r",
         (0x6064, 0): "r",
         (0x2300, 0): "w", (0x6060, 0): "w", (0x1006, 0): "w", (0x1017, 0): "w", (0x605A, 0): "w",
-        (0x6065, 0): "w", (0x6085, 0): "w", (0x6040, 0): "w",
+        (0x6065, 0): "w", (0x6085, 0): "w", (0x6040, 0): "w", (0x607D, 1): "w", (0x607D, 2): "w",
         (0x1400, 1): "w", (0x1400, 2): "w", (0x1800, 1): "w", (0x1800, 2): "w",
         (0x1401, 1): "w", (0x1801, 1): "w",
         (0x1600, 0): "rw", (0x1600, 1): "rw", (0x1600, 2): "rw",
@@ -108,9 +108,13 @@ class CiA402Drive:
                  cycle_period_us: int = 1000, heartbeat_ms: int = 100,
                  events: Callable[[DeviceEvent], None] | None = None, sdo_timeout: float = 0.5,
                  following_error_m: float = 0.01, quick_stop_decel: float = 20.0, quick_stop_option: int = 2,
-                 state_timeout: float = 1.0, eds: str | None = None):
+                 state_timeout: float = 1.0, eds: str | None = None,
+                 position_limits: tuple[float, float] | None = None):
         if not 1 <= node_id <= 127:
             raise ValueError(f"{name}: CANopen node id {node_id} is not in 1..127")
+        if position_limits is not None and not position_limits[0] < position_limits[1]:
+            raise ValueError(f"{name}: position limits {position_limits} need low < high (m)")
+        self.position_limits = position_limits  # m; written to 0x607D, the drive's own backstop
         if not counts_per_m or not math.isfinite(counts_per_m):
             raise ValueError(f"{name}: counts_per_m must be finite and nonzero, got {counts_per_m!r}")
         if not 100 <= cycle_period_us <= 1_000_000:
@@ -239,6 +243,10 @@ class CiA402Drive:
         self._write(0x605A, 0, self.quick_stop_option)
         self._write(0x6065, 0, min(0xFFFFFFFE, round(abs(self.following_error_m * self.counts_per_m))))
         self._write(0x6085, 0, min(0xFFFFFFFF, round(abs(self.quick_stop_decel * self.counts_per_m))))
+        if self.position_limits is not None:
+            lo, hi = sorted(round(x * self.counts_per_m) for x in self.position_limits)
+            self._write(0x607D, 1, lo)
+            self._write(0x607D, 2, hi)
         self._map_pdo(0x1400, 0x1600, self._rpdo_cob, 255, self.RPDO1_MAP)
         self._map_pdo(0x1800, 0x1A00, self._tpdo_cob, 1, self.TPDO1_MAP)
         for comm, cob in ((0x1401, 0x300), (0x1801, 0x280)):

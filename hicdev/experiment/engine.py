@@ -32,7 +32,7 @@ from hicdev.controllers.perturbation import ForcePerturbation, PositionPerturbat
 from hicdev.experiment import seeds
 from hicdev.experiment.plan import Plan, Trial, expand
 from hicdev.experiment.progress import Progress
-from hicdev.experiment.schema import ProtocolFile, check_against_rig, handle_origin, load_protocol, parse_protocol
+from hicdev.experiment.schema import ProtocolFile, check_against_rig, handle_origin, load_protocol
 from hicdev.experiment.trial import COMPLETED, TrialMachine
 from hicdev.session import Session, estop_on_signals
 
@@ -341,6 +341,8 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
     if out is not None and resume is not None and Path(out).resolve() == Path(resume).resolve():
         raise ConfigError(f"--out: {out} is the recording being resumed; write the new part to another file")
     origin = handle_origin(proto, cfg)
+    if progress is not None:
+        progress.done = first - 1  # trials of the session completed in earlier parts
     md = {PROTOCOL_METADATA: protocol_metadata(proto, plan, seed, part, session_id, first, previous, origin)}
     sess = Session(cfg, lockstep=lockstep, seed=seeds.emulator_seed(seed, part), out=out,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority, extra_metadata=md,
@@ -430,6 +432,6 @@ def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | N
     return run
 
 
-__all__ = ["ProtocolApp", "ProtocolRun", "ResumePoint", "format_summary", "parse_protocol",
+__all__ = ["ProtocolApp", "ProtocolRun", "ResumePoint", "format_summary",
            "perturbation_profiles", "prepare", "read_resume_point", "resume_point", "run_protocol",
            "run_protocol_cli"]
