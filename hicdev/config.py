@@ -98,6 +98,8 @@ class EmulatorConfig(_Strict):
     cart_mass: tuple[float, float] = Field((8.0, 3.0), description="kg; the lower axis carries the upper one")
     viscous: tuple[float, float] = Field((5.0, 5.0), description="N s/m")
     force_limit: tuple[float, float] = Field((300.0, 300.0), description="N, amplifier peak")
+    drive_loop_hz: float = Field(2000.0, ge=500, le=20000,
+                                 description="the emulated drives' inner position loop rate (thesis: 2-4 kHz)")
     jr3_noise: float = Field(0.05, ge=0, description="N, std of sensor noise")
     jr3_full_scales: tuple[int, int, int, int, int, int] = Field(
         (200, 200, 400, 120, 120, 120), description="Fx, Fy, Fz in N; Mx, My, Mz in 0.1 N m")

@@ -139,6 +139,9 @@ class Jr3BoardNode(SyncedNode):
             self._drop_moments += count
 
     # -- commands ----------------------------------------------------------
+    def accepts(self, arb_id: int) -> bool:
+        return arb_id & spec.NODE_MASK == self.node_id  # the firmware's own filter
+
     def handle(self, msg: can.Message) -> None:
         arb_id = msg.arbitration_id
         if not self.powered or arb_id & spec.NODE_MASK != self.node_id:

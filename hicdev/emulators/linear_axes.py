@@ -34,7 +34,8 @@ class LinearAxesSim(NodeGroup):
         for i, name in enumerate(("x1", "x2")):
             ax = config.axes[name]
             cart = CartAxis(mass=emu.cart_mass[i], viscous=emu.viscous[i], force_limit=emu.force_limit[i])
-            self.drives.append(CopleyDriveNode(ax.node_id, cart, counts_per_m=ax.counts_per_m))
+            self.drives.append(CopleyDriveNode(ax.node_id, cart, counts_per_m=ax.counts_per_m,
+                                               loop_rate=emu.drive_loop_hz))
         j = config.jr3
         self.jr3 = Jr3BoardNode(
             j.node_id,

@@ -41,7 +41,11 @@ class EmulatedNode:
         raise RuntimeError(f"{type(self).__name__} is not attached to a bus")
 
     def handle(self, msg: can.Message) -> None:
-        """One received frame (SYNC included)."""
+        """One received frame (SYNC goes to the simulation instead)."""
+
+    def accepts(self, arb_id: int) -> bool:
+        """Whether frames with this ID may concern the node, whatever its state (hosts route by it)."""
+        return True
 
     def tick(self, now: float) -> None:
         """Time has moved to ``now`` seconds (heartbeats, timers)."""
@@ -64,6 +68,11 @@ def _sender(bus: can.BusABC) -> Callable[[int, bytes], None]:
     return send
 
 
+def _accepts(node, arb_id: int) -> bool:
+    accepts = getattr(node, "accepts", None)
+    return True if accepts is None else accepts(arb_id)
+
+
 class _Host:
     def __init__(self, bus: can.BusABC, sim):
         self.bus = bus
@@ -71,15 +80,20 @@ class _Host:
         send = _sender(bus)
         for node in sim.nodes:
             node.attach(send)
+        self._route: dict[int, list] = {}  # CAN ID -> the nodes that take it (see accepts())
 
     def _handle(self, msg: can.Message) -> None:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             return
-        if msg.arbitration_id == SYNC_ID and msg.dlc <= 1:
+        arb_id = msg.arbitration_id
+        if arb_id == SYNC_ID and msg.dlc <= 1:
             self.sim.on_sync()
-        else:
-            for node in self.sim.nodes:
-                node.handle(msg)
+            return
+        nodes = self._route.get(arb_id)
+        if nodes is None:
+            nodes = self._route[arb_id] = [n for n in self.sim.nodes if _accepts(n, arb_id)]
+        for node in nodes:
+            node.handle(msg)
 
 
 class LockstepHost(_Host):

@@ -188,7 +188,10 @@ class ArmParticipant:
     def _validate(instruction: dict) -> None:
         if not isinstance(instruction, dict):
             raise ValueError(f"an instruction must be a dict, got {type(instruction).__name__}")
-        keys = set(instruction) - {"voluntary_feedback"}
+        keys = set(instruction) - {"voluntary_feedback", "cue"}
+        cue = instruction.get("cue", "")
+        if not isinstance(cue, str):
+            raise ValueError(f"a cue must be a string such as 'go' or 'beep', got {cue!r}")
         vf = instruction.get("voluntary_feedback", False)
         if not isinstance(vf, bool):
             raise ValueError(f"voluntary_feedback must be true or false, got {vf!r}")

@@ -29,13 +29,18 @@ class Hub:
     def __init__(self, channel: object):
         self.channel = channel
         self.endpoints: list[HubBus] = []
-        self.clock: Callable[[], float] = time.monotonic
+        # Time stamps of sent frames; None leaves them as the sender set them
+        # (in lockstep the recording stamps frames with control time anyway).
+        self.clock: Callable[[], float] | None = None
 
     def deliver(self, sender: "HubBus", msg: can.Message) -> None:
         for ep in self.endpoints:
             if ep is sender and not ep.receive_own_messages:
                 continue
-            ep._arrive(msg)
+            if ep._handler is not None:
+                ep._handler(msg)
+            else:
+                ep._queue.append(msg)
 
 
 def get_hub(channel: object) -> Hub:
@@ -70,8 +75,9 @@ class HubBus(can.BusABC):
             self._queue.append(msg)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if msg.timestamp == 0.0:
-            msg.timestamp = self.hub.clock()
+        clock = self.hub.clock
+        if clock is not None and msg.timestamp == 0.0:
+            msg.timestamp = clock()
         msg.channel = self.channel
         self.hub.deliver(self, msg)
 
