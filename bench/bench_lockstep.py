@@ -35,7 +35,7 @@ def main() -> None:
         s = sess.loop.stats
         walls.append(wall)
         print(f"run {i + 1}: {s.cycles} cycles, {s.sim_s:.1f} s simulated in {wall:.2f} s wall "
-              f"(loop {s.wall_s:.2f} s) = {s.sim_s / wall:.1f}x real time"
+              f"(loop {s.wall_s:.2f} s, CPU {s.cpu_s:.2f} s) = {s.sim_s / wall:.1f}x real time"
               f"{', recorded' if out else ''}; stop: {sess.safety.stop}")
     best = min(walls)
     print(f"RESULT lockstep {args.seconds:.0f} s simulated: best {best:.2f} s wall, "

@@ -116,7 +116,7 @@ def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | N
 
         try:
             sess = run_admittance(cfg, duration, lockstep=lockstep, seed=seed, out=out, command=command,
-                                  fifo_priority=fifo)
+                                  fifo_priority=fifo, on_session=lambda s: _estop_key_thread(s.safety))
         except DeviceError as exc:
             raise click.ClickException(f"rig bring-up failed: {exc}") from None
         loop = sess.loop

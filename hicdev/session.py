@@ -145,11 +145,16 @@ def estop_on_signals(safety: SafetySupervisor):
 
 def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True, seed: int | None = None,
                    out=None, participant=None, command: str = "", fifo_priority: int = 0,
-                   stop_after_safety: float = 0.1):
-    """An admittance session: bring up, run ``duration`` s (or until a stop), close. Returns the session."""
+                   stop_after_safety: float = 0.1, on_session=None):
+    """An admittance session: bring up, run ``duration`` s (or until a stop), close. Returns the session.
+
+    ``on_session(session)`` is called before bring-up (the CLI hooks its E-stop key there).
+    """
     sess = Session(config, lockstep=lockstep, seed=seed, out=out, participant=participant,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority)
     try:
+        if on_session is not None:
+            on_session(sess)
         sess.bring_up()
         app = sess.admittance_app()
         app.start()

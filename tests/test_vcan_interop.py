@@ -190,6 +190,18 @@ def is_heartbeat(arb_id: int, data: bytes) -> bool:
     return arb_id in HEARTBEATS and data[:1] != b"\x00"  # 0x00 is the boot-up frame
 
 
+def wire_order(frames: list[CandumpFrame]) -> list[CandumpFrame]:
+    """candump's frames in the order they entered the kernel (their time stamps), markers dropped.
+
+    The kernel stamps a frame when the sender's CPU puts it on the vcan
+    loopback and then delivers it to each socket from that CPU's backlog; with
+    two CPUs, a frame sent on one can reach candump's socket before an earlier
+    one sent on the other (seen under qemu: a TPDO printed before the SYNC it
+    answers). The stamps keep the order the frames entered the bus.
+    """
+    return sorted((f for f in frames if f.arb_id not in (PROBE_ID, END_ID)), key=lambda f: f.t)
+
+
 def test_candump_capture_equals_the_recording(captured_session):
     """Same IDs, data and order; the drives' heartbeats may be recorded up to one cycle late.
 
@@ -203,7 +215,7 @@ def test_candump_capture_equals_the_recording(captured_session):
     """
     out, log = captured_session
     rec = read_recording(out)
-    captured = [(f.arb_id, f.data) for f in read_candump(log) if f.arb_id not in (PROBE_ID, END_ID)]
+    captured = [(f.arb_id, f.data) for f in wire_order(read_candump(log))]
     recorded = [(i, d) for _, i, d, _ in rec.frames.tuples()]
     assert len(captured) == len(recorded)
     others = [[(0.0, i, d) for i, d in seq if not is_heartbeat(i, d)] for seq in (captured, recorded)]
@@ -231,12 +243,23 @@ def heartbeat_lags(captured: list, recorded: list) -> list[int]:
     return [r - c for c, r in zip(places(captured), places(recorded))]
 
 
-def test_replay_of_the_candump_capture_against_a_fresh_rig(captured_session):
+def test_replay_of_the_candump_capture(captured_session):
+    """candump's own log, replayed in lockstep against a fresh rig (in-process hub): the same answers."""
     _, log = captured_session
-    frames = [f for f in read_candump(log) if f.arb_id not in (PROBE_ID, END_ID)]
-    report = replay_candump(frames, BUS, rig=RIG, speed="lockstep", answer_timeout=TIMEOUT)
+    report = replay_candump(wire_order(read_candump(log)), rig=RIG, speed="lockstep")
     assert report.ok, report.summary()
     assert report.payloads(0x185)[1] == report.payloads(0x185)[0] != []
+
+
+def test_replay_over_vcan_against_a_threaded_rig(captured_session):
+    """The bring-up and the first 100 cycles of the capture, replayed over vcan0 to an emulator thread."""
+    _, log = captured_session
+    frames = wire_order(read_candump(log))
+    syncs = [k for k, f in enumerate(frames) if f.arb_id == 0x080]
+    part = frames[:syncs[100]]
+    report = replay_candump(part, BUS, rig=RIG, speed="lockstep", answer_timeout=TIMEOUT)
+    assert report.ok, report.summary()
+    assert len(report.payloads(0x185)[1]) == 100
 
 
 def test_cansend_nmt_and_sdo_answered_on_the_wire(tmp_path):
