@@ -112,13 +112,16 @@ def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | N
     command = " ".join(["hicdev", *sys.argv[1:]])
     if what == "admittance":
         from hicdev.devices import DeviceError
+        from hicdev.recording.background import RecordingError
         from hicdev.session import run_admittance
 
         try:
             sess = run_admittance(cfg, duration, lockstep=lockstep, seed=seed, out=out, command=command,
                                   fifo_priority=fifo, on_session=lambda s: _estop_key_thread(s.safety))
         except DeviceError as exc:
-            raise click.ClickException(f"rig bring-up failed: {exc}") from None
+            raise click.ClickException(f"rig bring-up failed (drives disabled): {exc}") from None
+        except RecordingError as exc:
+            raise click.ClickException(f"recording failed, session ended with the drives disabled: {exc}") from None
         loop = sess.loop
         s = loop.stats if loop else None
         if s:

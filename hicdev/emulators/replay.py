@@ -18,9 +18,8 @@ devices' frames in the log.
   divided by ``speed`` against an emulator on wall-clock time, as the real rig
   ran. Heartbeats then follow the wall clock, so they differ from the log's.
 
-Times in the log only pace a real-time replay; a step back in time (hicdev
-recordings stamp bring-up frames on the monotonic clock and the cycles from
-0 s) or a gap longer than ``max_gap`` is not waited for.
+Times in the log only pace a real-time replay; a step back in time (a log
+stitched from two captures) or a gap longer than ``max_gap`` is not waited for.
 """
 
 from __future__ import annotations

@@ -141,10 +141,14 @@ class BackgroundRecorder:
         return value
 
     def _check_child(self) -> None:
-        if self._conn.poll():
+        try:
+            if not self._conn.poll():
+                return
             kind, value = self._conn.recv()
-            if kind == "error":
-                raise RecordingError(f"recording {self.path}: {value}")
+        except (EOFError, OSError):
+            raise RecordingError(f"recording {self.path}: the recorder process ended unexpectedly") from None
+        if kind == "error":
+            raise RecordingError(f"recording {self.path}: {value}")
 
     def _send(self, msg) -> None:
         try:

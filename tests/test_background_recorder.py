@@ -1,0 +1,73 @@
+"""The recorder that encodes in a child process: same bytes, and failures that stop the session."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import pytest
+
+from hicdev.models.hand import PassiveHand
+from hicdev.recording import Recorder, read_recording
+from hicdev.recording.background import BackgroundRecorder, RecordingError
+from hicdev.session import Session
+from rigtools import rig_config
+
+
+def feed(rec):
+    ch = rec.define_channel("/x", {"a": "m", "s": ""}, "test")
+    rec.add_metadata("run", {"seed": "1"})
+    for k in range(300):
+        t = k * 0.001
+        rec.frame(t, 0x080, b"", False)
+        rec.frame(t, 0x185, bytes([k & 0xFF, 1, 2, 3, 4, 5]), True)
+        ch.write(t, (k * 1e-3, "on" if k % 2 else "off"))
+        if k == 150:
+            rec.event(t, "mark", note="half")
+        rec.tick(t)
+    rec.close()
+
+
+def test_same_bytes_as_the_in_process_recorder(tmp_path):
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    feed(Recorder(a))
+    feed(BackgroundRecorder(b))
+    assert a.read_bytes() == b.read_bytes()
+    r = read_recording(b)
+    assert len(r.frames.t) == 600 and r.events[0]["kind"] == "mark"
+
+
+def test_unwritable_file_is_a_clear_error():
+    with pytest.raises(RecordingError, match="No space left|Errno 28"):
+        rec = BackgroundRecorder("/dev/full")
+        feed(rec)
+
+
+def test_refused_channel_raises_in_the_caller(tmp_path):
+    rec = BackgroundRecorder(tmp_path / "c.mcap")
+    try:
+        rec.define_channel("/x", {"a": "m"})
+        with pytest.raises(RecordingError, match="already used"):
+            rec.define_channel("/x", {"a": "m"})
+    finally:
+        rec.close()
+
+
+def test_recorder_dying_mid_run_ends_the_session_with_drives_disabled(tmp_path):
+    sess = Session(rig_config(), lockstep=True, seed=1, participant=PassiveHand(), out=tmp_path / "d.mcap")
+    sess.bring_up()
+    app = sess.admittance_app()
+    app.start()
+    loop = sess.make_loop(app)
+    loop.run(0.2)
+    os.kill(sess.recorder._proc.pid, signal.SIGKILL)
+    sess.recorder._proc.join(5)
+    with pytest.raises(RecordingError):
+        try:
+            loop.run(1.0)
+        finally:
+            drives = sess.rig.emulator.sim.drives
+            sess.rig.close()
+            assert all(d.state != "OPERATION ENABLED" for d in drives)
+            with pytest.raises(RecordingError):
+                sess.recorder.close()

@@ -1,0 +1,71 @@
+"""The hicdev command: help everywhere, a session and its summary, clear errors for bad rig files."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from hicdev.cli import main
+from rigtools import RIG
+
+COMMANDS = [[], ["run"], ["emulate"], ["inspect"], ["export"], ["export", "candump"], ["model"], ["model", "arm"]]
+
+
+@pytest.mark.parametrize("cmd", COMMANDS, ids=lambda c: " ".join(c) or "hicdev")
+def test_every_command_has_help(cmd):
+    res = CliRunner().invoke(main, [*cmd, "--help"])
+    assert res.exit_code == 0, res.output
+    assert "Usage:" in res.output
+
+
+def test_run_admittance_then_inspect_and_export(tmp_path):
+    out = tmp_path / "run.mcap"
+    runner = CliRunner()
+    res = runner.invoke(main, ["run", "admittance", "--rig", str(RIG), "--duration", "0.5", "--lockstep",
+                               "--seed", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert out.exists()
+    res = runner.invoke(main, ["inspect", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "/axes" in res.output and "0x185" in res.output and "rig.enabled" in res.output
+    res = runner.invoke(main, ["inspect", "--json", str(out)])
+    summary = json.loads(res.output)
+    assert summary
+    log = tmp_path / "run.log"
+    res = runner.invoke(main, ["export", "candump", str(out), "-o", str(log)])
+    assert res.exit_code == 0, res.output
+    first = log.read_text().splitlines()[0]
+    assert first.startswith("(") and " can0 " in first and "#" in first
+
+
+def test_bad_rig_file_names_file_field_and_reason(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(RIG.read_text().replace("node_id = 5", "node_id = 300"))
+    res = CliRunner().invoke(main, ["run", "admittance", "--rig", str(bad), "--duration", "0.1", "--lockstep"])
+    assert res.exit_code != 0
+    assert f"{bad}: axes.x1.node_id:" in res.output and "127" in res.output
+
+
+def test_bad_bus_override_is_refused_before_anything_opens(tmp_path):
+    res = CliRunner().invoke(main, ["run", "admittance", "--rig", str(RIG), "--bus", "nosuchbus:x", "--lockstep"])
+    assert res.exit_code != 0
+    assert "unknown python-can interface" in res.output
+
+
+def test_jr3_node_sharing_a_drive_id_is_refused(tmp_path):
+    bad = tmp_path / "clash.toml"
+    bad.write_text(RIG.read_text().replace("[jr3]\nnode_id = 1", "[jr3]\nnode_id = 5"))
+    res = CliRunner().invoke(main, ["run", "admittance", "--rig", str(bad), "--lockstep"])
+    assert res.exit_code != 0
+    assert "jr3.node_id 5" in res.output or "node id" in res.output
+
+
+def test_model_arm_json_has_the_issue_keys():
+    res = CliRunner().invoke(main, ["model", "arm", "--json"])
+    assert res.exit_code == 0, res.output
+    gt = json.loads(res.output)
+    assert len(gt["bip"]) == 3
+    assert len(gt["reach"]["D_q"]) == 2 and len(gt["reach"]["K_q"][0]) == 2
+    assert len(gt["circle_high"]["D_x"]) == 2 and len(gt["circle_high"]["K_x"]) == 2
