@@ -61,7 +61,7 @@ def test_recorder_dying_mid_run_ends_the_session_with_drives_disabled(tmp_path):
     loop = sess.make_loop(app)
     loop.run(0.2)
     os.kill(sess.recorder._proc.pid, signal.SIGKILL)
-    sess.recorder._proc.join(5)
+    sess.recorder._proc.wait(5)
     with pytest.raises(RecordingError):
         try:
             loop.run(1.0)

@@ -19,8 +19,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
 from hicdev.config import load_rig
 from hicdev.recording.reader import read_recording
 from hicdev.session import run_admittance

@@ -340,6 +340,10 @@ class CopleyDriveNode(SyncedNode):
         for rp in self._rpdos:
             rx[rp.cob] = (lambda data, rp=rp: self._on_rpdo(rp, data))
         self._rx = rx
+        self.routes_changed()
+
+    def accepts(self, arb_id: int) -> bool:
+        return arb_id in self._rx
 
     def _on_rpdo(self, rp: _Rpdo, data: bytes) -> None:
         if self._nmt != NMT_OPERATIONAL:

@@ -44,8 +44,14 @@ class EmulatedNode:
         """One received frame (SYNC goes to the simulation instead)."""
 
     def accepts(self, arb_id: int) -> bool:
-        """Whether frames with this ID may concern the node, whatever its state (hosts route by it)."""
+        """Whether frames with this ID may concern the node, whatever its state (hosts route by it).
+
+        A node whose answer changes (e.g. remapped PDO COB-IDs) calls ``self.routes_changed()``.
+        """
         return True
+
+    def routes_changed(self) -> None:  # replaced by the host
+        pass
 
     def tick(self, now: float) -> None:
         """Time has moved to ``now`` seconds (heartbeats, timers)."""
@@ -78,9 +84,10 @@ class _Host:
         self.bus = bus
         self.sim = sim
         send = _sender(bus)
+        self._route: dict[int, list] = {}  # CAN ID -> the nodes that take it (see accepts())
         for node in sim.nodes:
             node.attach(send)
-        self._route: dict[int, list] = {}  # CAN ID -> the nodes that take it (see accepts())
+            node.routes_changed = self._route.clear
 
     def _handle(self, msg: can.Message) -> None:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:

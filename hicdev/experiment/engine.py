@@ -38,6 +38,26 @@ from hicdev.session import Session, estop_on_signals
 
 PROTOCOL_METADATA = "protocol"
 SUMMARY_METADATA = "protocol_summary"
+GROUND_TRUTH_METADATA = "ground_truth"
+TWIN_TOPIC = "/truth/twin"
+#: the twin runs this much past the end of the perturbation (covers the analysis windows, 115/400 ms,
+#: plus the Savitzky-Golay half window)
+TWIN_MARGIN = 0.3
+TWIN_MIN = 0.5
+_UNSET = object()
+
+
+def ground_truth_of(session: Session):
+    """The emulated rig's validation-only ground truth, or None (a real rig never has one)."""
+    emu = getattr(session.rig, "emulator", None)
+    if emu is None:
+        return None
+    gt = getattr(emu, "ground_truth", _UNSET)
+    if gt is _UNSET:  # the composition root does not build it: ask the emulator package (emulated rigs only)
+        from hicdev.emulators.ground_truth import ground_truth_for
+
+        gt = ground_truth_for(emu, session.config, session.rig.axes)
+    return gt
 
 
 # -- perturbation profiles, precomputed per angle --------------------------------
@@ -80,6 +100,10 @@ class ProtocolApp:
         profiles = perturbation_profiles(proto, session.config, angles)
         self.machine = TrialMachine(proto, origin, profiles, session.config.period, self._emit,
                                     self._instruct, self)
+        self.truth = ground_truth_of(session)
+        self._twin_ch = None
+        if self.truth is not None:
+            self._start_truth()
         self._next = 0
         self._block = 0
         self._last_task = None
@@ -195,9 +219,36 @@ class ProtocolApp:
                 "last_completed": max(done) if done else None,
                 "remaining": len(self.trials) - len(done)}
 
+    # -- ground truth (emulated rig only; validation) ------------------------------
+    def _start_truth(self) -> None:
+        rec = self.session.recorder
+        if rec is None:
+            return
+        self._twin_ch = rec.define_channel(TWIN_TOPIC, self.truth.fields, self.truth.description)
+        rec.add_metadata(GROUND_TRUTH_METADATA, {
+            k: json.dumps(v) for k, v in {**self.truth.static_truth(), "twin_topic": TWIN_TOPIC,
+                                          "coordinates": "twin rows in rig coordinates (arm = rig + "
+                                                         "handle_origin); D_q, K_q in truth.twin events"}.items()})
+
+    def _record_twin(self, t: float, fields: dict) -> None:
+        """At a perturbation onset: the unperturbed twin over the analysis window, and the true D_q, K_q."""
+        m, adm = self.machine, self.adm
+        duration = max(TWIN_MIN, self.proto.perturbation.T_pert + TWIN_MARGIN)
+        twin = self.truth.twin(t, duration, admittance=m.dynamic, setpoint=m.onset_setpoint,
+                               adm_state=(adm.x, adm.v, adm.a), measured_force=self.adm_app.force())
+        ch = self._twin_ch
+        if ch is not None:
+            n = fields["trial"]
+            for tk, row in zip(twin.times, twin.rows):
+                ch.write(tk, (n, *row))
+        self.session.event("truth.twin", trial=fields["trial"], samples=len(twin.rows), period=twin.period,
+                           D_q=twin.D_q, K_q=twin.K_q, window_s=0.115)
+
     # -- events and instructions -------------------------------------------------
     def _emit(self, t: float, kind: str, fields: dict) -> None:
         self.session.event(kind, **fields)
+        if kind == "perturbation.onset" and self.truth is not None:
+            self._record_twin(t, fields)
         p = self.progress
         if p is not None:
             if kind == "trial.start":
@@ -314,8 +365,15 @@ def prepare(proto: ProtocolFile, cfg: RigConfig, seed: int | None, resume: str |
 
 
 def protocol_metadata(proto: ProtocolFile, plan: Plan, seed: int, part: int, session_id: str,
-                      first_trial: int, previous: str, origin) -> dict[str, str]:
-    return {"name": proto.name, "file": proto.source, "text": proto.text, "task": proto.task.kind,
+                      first_trial: int, previous: str, origin, rig: RigConfig | None = None) -> dict[str, str]:
+    extra = {}
+    if rig is not None:  # what the analysis needs of the rig (eqs. 3.40, 4.12; force axes)
+        a = rig.admittance
+        extra = {"admittance": json.dumps({"mass": list(a.mass), "damping": list(a.damping),
+                                           "handle_mass": list(a.handle_mass)}),
+                 "force_axes": json.dumps({"map": list(rig.jr3.axis_map), "sign": list(rig.jr3.axis_sign)}),
+                 "period_s": repr(rig.period)}
+    return {**extra, "name": proto.name, "file": proto.source, "text": proto.text, "task": proto.task.kind,
             "seed": str(seed), "seed_tree": seeds.SEED_TREE_DOC, "plan": plan.to_json(),
             "trials": str(len(plan.trials)), "session_id": session_id, "part": str(part),
             "first_trial": str(first_trial), "previous": previous, "handle_origin": json.dumps(list(origin)),
@@ -343,7 +401,8 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
     origin = handle_origin(proto, cfg)
     if progress is not None:
         progress.done = first - 1  # trials of the session completed in earlier parts
-    md = {PROTOCOL_METADATA: protocol_metadata(proto, plan, seed, part, session_id, first, previous, origin)}
+    md = {PROTOCOL_METADATA: protocol_metadata(proto, plan, seed, part, session_id, first, previous, origin,
+                                                 cfg)}
     sess = Session(cfg, lockstep=lockstep, seed=seeds.emulator_seed(seed, part), out=out,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority, extra_metadata=md,
                    participant=participant)

@@ -100,6 +100,11 @@ class TrialMachine:
         self._beep_pending = False
         self._beep_at = math.inf
 
+    @property
+    def onset_setpoint(self) -> tuple[float, float]:
+        """The set-point held when the static perturbation started (rig coordinates)."""
+        return getattr(self, "_base", (self.sp1, self.sp2))
+
     # -- coordinates -------------------------------------------------------
     def to_rig(self, p) -> tuple[float, float]:
         return (p[0] - self.o1, p[1] - self.o2)

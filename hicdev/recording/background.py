@@ -18,9 +18,12 @@ rig.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import resource
+import socket
+import subprocess
+import sys
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -50,11 +53,12 @@ class _Channel:
         self.write_v(tuple(values))
 
 
-def _serve(conn, path: str, kwargs: dict) -> None:
+def _serve(conn) -> None:
     """The child: replay the parent's batches into a real Recorder."""
     rec = None
     channels: dict[str, Any] = {}
     try:
+        _, path, kwargs = conn.recv()
         rec = Recorder(path, **kwargs)
         conn.send(("ok", None))
         while True:
@@ -110,14 +114,18 @@ class BackgroundRecorder:
         self.path = Path(path)
         self.flush_interval = float(flush_interval)
         self.child_cpu_s = 0.0
-        ctx = mp.get_context("spawn")  # the parent has threads; fork would copy their locks
-        self._conn, child_end = ctx.Pipe()
         kwargs = dict(metadata=metadata, flush_interval=flush_interval, deterministic=deterministic,
                       compression=compression, digits=digits)
-        self._proc = ctx.Process(target=_serve, args=(child_end, os.fspath(path), kwargs),
-                                 name="hicdev-recorder", daemon=True)
-        self._proc.start()
-        child_end.close()
+        # A fresh interpreter on one end of a socket pair: unlike multiprocessing's
+        # spawn it does not re-import the caller's __main__, and unlike fork it
+        # copies no locks held by the parent's threads.
+        ours, theirs = socket.socketpair()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "hicdev.recording.background", str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+        theirs.close()
+        self._conn = Connection(ours.detach())
+        self._send(("start", os.fspath(path), kwargs))
         self._frames: list[tuple] = []
         self.frame_append = self._frames.append
         self._events: list[tuple[int, bytes]] = []
@@ -213,9 +221,11 @@ class BackgroundRecorder:
             self.child_cpu_s = self._expect("closed", f"closing the recording {self.path}", timeout=120.0)
         finally:
             self.closed = True
-            self._proc.join(10)
-            if self._proc.is_alive():
+            try:
+                self._proc.wait(10)
+            except subprocess.TimeoutExpired:
                 self._proc.kill()
+                self._proc.wait()
             self._conn.close()
 
     def _check_open(self) -> None:
@@ -227,3 +237,7 @@ class BackgroundRecorder:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+if __name__ == "__main__":
+    _serve(Connection(int(sys.argv[1])))

@@ -67,15 +67,19 @@ class CanPort:
         if msg.is_error_frame or msg.is_remote_frame:
             return
         arb_id = msg.arbitration_id
-        if self.taps:
+        taps = self.taps
+        if taps:
             t = self.now()
             data = bytes(msg.data)
-            for tap in self.taps:
+            for tap in taps:
                 tap(t, arb_id, data, True)
-        for handler in self._subs.get(arb_id, ()):
-            handler(msg)
-        for handler in self._catch_all:
-            handler(msg)
+        handlers = self._subs.get(arb_id)
+        if handlers:
+            for handler in handlers:
+                handler(msg)
+        if self._catch_all:
+            for handler in self._catch_all:
+                handler(msg)
 
     def poll(self, timeout: float = 0.0) -> int:
         """Dispatch every frame that has arrived; wait up to ``timeout`` for the first one."""
