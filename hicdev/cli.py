@@ -175,6 +175,40 @@ def export_candump(recording: str, output: str | None, interface: str) -> None:
         write_candump(rec, sys.stdout, interface=interface)
 
 
+@main.command()
+@click.argument("log", type=click.Path(exists=True, dir_okay=False))
+@click.option("--rig", "rig_file", default="rigs/linear-axes.toml", show_default=True,
+              type=click.Path(exists=True, dir_okay=False), help="rig file: node IDs, physics and seed of the emulated rig")
+@click.option("--bus", default=None, help="bus to replay on (default: a private in-process bus)")
+@click.option("--speed", default="lockstep", show_default=True,
+              help="'lockstep' (one frame at a time, simulated time) or a real-time factor, e.g. 1.0")
+@click.option("--seed", type=int, default=None, help="emulator seed (as given to hicdev run --seed)")
+@click.option("--external", is_flag=True, help="do not start emulators: one already serves --bus (hicdev emulate)")
+@click.option("--max-report", type=int, default=20, show_default=True, help="differences to print")
+def replay(log: str, rig_file: str, bus: str | None, speed: str, seed: int | None, external: bool,
+           max_report: int) -> None:
+    """Replay the controller's frames of LOG (candump log or MCAP) against the emulated rig.
+
+    Prints what the emulator answered against the devices' frames in LOG;
+    exit status 1 when they differ.
+    """
+    from hicdev.emulators.replay import ReplayError, replay_candump
+    from hicdev.recording.candump import CandumpError
+
+    cfg = _load(rig_file, bus)
+    try:
+        pace = "lockstep" if speed == "lockstep" else float(speed)
+    except ValueError:
+        raise click.BadParameter(f"{speed!r}: use 'lockstep' or a number > 0", param_hint="--speed") from None
+    try:
+        report = replay_candump(log, bus, rig=cfg, speed=pace, serve=not external, seed=seed)
+    except (ReplayError, CandumpError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo("\n".join(report.summary().splitlines()[: 4 + max_report]))
+    if not report.ok:
+        raise SystemExit(1)
+
+
 @main.group()
 def model() -> None:
     """Neuromechanical models and their ground truth."""
@@ -191,6 +225,45 @@ def model_arm(as_json: bool) -> None:
         click.echo(json.dumps(gt))
     else:
         click.echo(json.dumps(gt, indent=2))
+
+
+@main.group()
+def analyze() -> None:
+    """Analyses of recorded sessions (chapter 4)."""
+
+
+@analyze.command("impedance")
+@click.argument("static_rec", metavar="STATIC")
+@click.argument("dynamic_rec", metavar="DYNAMIC")
+@click.option("--report", "report_dir", type=click.Path(file_okay=False), default=None,
+              help="folder for the PNG plots (jerk_esd.png, endpoint_ellipses.png)")
+@click.option("--json", "as_json", is_flag=True, help="print only the JSON object of the results")
+@click.option("--arm-lengths", nargs=2, type=float, default=None, metavar="L1 L2",
+              help="participant upper-arm and forearm lengths, m (default: the recording's ground truth)")
+def analyze_impedance(static_rec: str, dynamic_rec: str, report_dir: str | None, as_json: bool,
+                      arm_lengths: tuple[float, float] | None) -> None:
+    """Estimate pi (STATIC session) and D_q, K_q (DYNAMIC session) by feedback jerk isolation.
+
+    STATIC and DYNAMIC are protocol recordings (MCAP); a resumed session is given as its
+    parts joined by commas, or as its last part (earlier parts are found through their
+    'previous' paths). Prints the tables of the thesis (with NRMSEs and NAEs when the
+    recordings carry ground truth).
+    """
+    from hicdev.analysis.recordings import RecordingError, read_session
+    from hicdev.analysis.report import analyze_sessions, format_tables, report_json
+
+    try:
+        static = read_session(static_rec.split(","))
+        dynamic = read_session(dynamic_rec.split(","))
+        rep = analyze_sessions(static, dynamic, arm_lengths=arm_lengths, report_dir=report_dir)
+    except (RecordingError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    if as_json:
+        click.echo(json.dumps(report_json(rep)))
+        return
+    click.echo(format_tables(rep), nl=False)
+    if report_dir:
+        click.echo(f"plots: {report_dir}/jerk_esd.png, {report_dir}/endpoint_ellipses.png", err=True)
 
 
 if __name__ == "__main__":

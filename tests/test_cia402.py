@@ -279,19 +279,23 @@ def test_enable_from_fault_raises_then_fault_reset(bench):
 def test_csp_tracks_with_one_period_lag(bench):
     b = bench
     b.up()
+    # Control time as the loop keeps it: one period per SYNC, whatever the wall clock
+    # does (an unpaced test loop under qemu TCG takes several ms a cycle).
+    k = [0]
+    b.port.now = lambda: k[0] * 1e-3
     v = 0.1  # m/s ramp
     x = b.drv.position
     velocities = []
     for _ in range(300):
         x += v * 1e-3
         b.drv.set_target(x)
+        k[0] += 1
         b.cycle()
         velocities.append(b.drv.velocity)
     # The target sent in cycle k is latched at SYNC k+1 and reached over the following period.
     lag = x - b.node.position
     assert 0.5 * v * 1e-3 < lag < 3.5 * v * 1e-3, lag
-    # Estimated from TPDO position differences; on a thread, control time is the wall clock of an
-    # unpaced test loop, so judge the typical cycle.
+    # Estimated from TPDO position differences over the cycle period.
     assert sorted(velocities[-50:])[25] == pytest.approx(v, rel=0.05)
     assert b.drv.position == pytest.approx(b.node._pos_counts * 1e-6)
     assert b.drv.target == pytest.approx(x, abs=1e-6)

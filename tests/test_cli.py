@@ -10,7 +10,8 @@ from click.testing import CliRunner
 from hicdev.cli import main
 from rigtools import RIG
 
-COMMANDS = [[], ["run"], ["emulate"], ["inspect"], ["export"], ["export", "candump"], ["model"], ["model", "arm"]]
+COMMANDS = [[], ["run"], ["emulate"], ["inspect"], ["export"], ["export", "candump"], ["model"], ["model", "arm"],
+            ["replay"]]
 
 
 @pytest.mark.parametrize("cmd", COMMANDS, ids=lambda c: " ".join(c) or "hicdev")

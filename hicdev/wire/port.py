@@ -13,6 +13,7 @@ supervision (heartbeats) runs on the same time as the emulated devices.
 
 from __future__ import annotations
 
+import collections
 import time
 from typing import Callable
 
@@ -33,6 +34,7 @@ class CanPort:
         self._catch_all: list[Handler] = []
         self.taps: list[Tap] = []
         self._nowait = getattr(bus, "recv_nowait", None)
+        self._early: collections.deque[can.Message] = collections.deque()  # tapped, not yet dispatched
 
     # -- subscriptions -------------------------------------------------
     def subscribe(self, arb_id: int | None, handler: Handler) -> None:
@@ -53,6 +55,8 @@ class CanPort:
             raise ValueError(f"not a standard CAN data frame: id 0x{arb_id:X}, {len(data)} bytes")
         msg = data_frame(arb_id, data)
         if self.taps:
+            if self._nowait is None:
+                self._tap_arrived()
             t = self.now()
             data = bytes(data)
             for tap in self.taps:
@@ -63,12 +67,30 @@ class CanPort:
             raise can.CanOperationError(f"send of 0x{arb_id:03X}#{bytes(data).hex().upper()} failed: {exc}") from exc
 
     # -- receiving -----------------------------------------------------
-    def _dispatch(self, msg: can.Message) -> None:
+    def _tap_arrived(self) -> None:
+        """Tap what has already arrived before a send, so the recording keeps wire order.
+
+        On a threaded or kernel bus a frame (a heartbeat, say) can arrive
+        while the controller is busy; it is tapped now and dispatched by the
+        next poll(). The lockstep hub needs none of this: it delivers in order.
+        """
+        while True:
+            msg = self.bus.recv(0.0)
+            if msg is None:
+                return
+            if not (msg.is_error_frame or msg.is_remote_frame):
+                t = self.now()
+                data = bytes(msg.data)
+                for tap in self.taps:
+                    tap(t, msg.arbitration_id, data, True)
+            self._early.append(msg)
+
+    def _dispatch(self, msg: can.Message, tapped: bool = False) -> None:
         if msg.is_error_frame or msg.is_remote_frame:
             return
         arb_id = msg.arbitration_id
         taps = self.taps
-        if taps:
+        if taps and not tapped:
             t = self.now()
             data = bytes(msg.data)
             for tap in taps:
@@ -94,7 +116,11 @@ class CanPort:
                 n += 1
                 msg = nowait()
             return n
-        msg = self.bus.recv(timeout)
+        early = self._early
+        while early:
+            self._dispatch(early.popleft(), tapped=True)
+            n += 1
+        msg = self.bus.recv(0.0 if n else timeout)
         while msg is not None:
             self._dispatch(msg)
             n += 1
