@@ -1,6 +1,6 @@
 """Recording benchmarks: data lost to SIGKILL (benchmark (c) of the issue) and cost per control cycle.
 
-    .venv/bin/python bench/bench_recording_kill.py kill  [--kills 20] [--rate 1000] [--flush-interval 0.05]
+    .venv/bin/python bench/bench_recording_kill.py kill  [--kills 20] [--rate 1000] [--flush-interval 0.05] [--background]
     .venv/bin/python bench/bench_recording_kill.py cycle [--cycles 20000]
 
 ``kill``: a child process records a 1 kHz rig-like load paced by the wall
@@ -9,6 +9,9 @@ seconds since start) and, after each cycle, stores the last control time it
 handed to the recorder in a memory-mapped side file (page cache survives
 SIGKILL). The parent kills it with SIGKILL at a random moment, reads the
 killed file and reports lost data = last handed-over time - last recorded time.
+With --background the child records through BackgroundRecorder, as a session
+does: the recorder process outlives the killed controller and finishes the
+file, so it is complete (not truncated) and loses only what was not yet sent.
 
 ``cycle``: the same per-cycle load in a tight loop (lockstep-like, data time
 advancing 1 ms per cycle) and its wall cost per cycle, for the recorder as
@@ -69,10 +72,15 @@ class Load:
 
 # -- kill ------------------------------------------------------------------
 
-def child(out: str, side: str, rate: float, flush_interval: float, duration: float) -> None:
+def child(out: str, side: str, rate: float, flush_interval: float, duration: float,
+          background: bool = False) -> None:
     with open(side, "r+b") as f:
         mm = mmap.mmap(f.fileno(), SIDE.size)
-    rec = Recorder(out, metadata={"bench": {"what": "kill"}}, flush_interval=flush_interval)
+    if background:
+        from hicdev.recording.background import BackgroundRecorder as make
+    else:
+        make = Recorder
+    rec = make(out, metadata={"bench": {"what": "kill"}}, flush_interval=flush_interval)
     load = Load(rec)
     period = 1.0 / rate
     t0 = time.monotonic()
@@ -97,11 +105,12 @@ def last_recorded(path: str) -> tuple[float, bool]:
     return (max(ends) if ends else 0.0), r.truncated
 
 
-def one_kill(tmp: Path, i: int, rate: float, flush_interval: float, rng: random.Random) -> tuple[float, bool]:
+def one_kill(tmp: Path, i: int, rate: float, flush_interval: float, rng: random.Random,
+             background: bool = False) -> tuple[float, bool]:
     out, side = tmp / f"kill{i}.mcap", tmp / f"kill{i}.side"
     side.write_bytes(SIDE.pack(-1.0))
     proc = subprocess.Popen([sys.executable, __file__, "child", str(out), str(side), "--rate", str(rate),
-                             "--flush-interval", str(flush_interval)])
+                             "--flush-interval", str(flush_interval)] + (["--background"] if background else []))
     kill_at = rng.uniform(0.4, 1.2)  # of control time in the child
     deadline = time.monotonic() + 30
     while SIDE.unpack(side.read_bytes())[0] < kill_at:
@@ -112,21 +121,26 @@ def one_kill(tmp: Path, i: int, rate: float, flush_interval: float, rng: random.
     proc.wait()
     handed = SIDE.unpack(side.read_bytes())[0]
     recorded, truncated = last_recorded(str(out))
+    deadline = time.monotonic() + 10
+    while background and truncated and time.monotonic() < deadline:
+        time.sleep(0.05)  # the recorder process is finishing the file
+        recorded, truncated = last_recorded(str(out))
     return handed - recorded, truncated
 
 
-def run_kills(kills: int, rate: float, flush_interval: float, seed: int) -> None:
+def run_kills(kills: int, rate: float, flush_interval: float, seed: int, background: bool = False) -> None:
     rng = random.Random(seed)
     losses, not_truncated = [], 0
     with tempfile.TemporaryDirectory() as d:
         for i in range(kills):
-            loss, truncated = one_kill(Path(d), i, rate, flush_interval, rng)
+            loss, truncated = one_kill(Path(d), i, rate, flush_interval, rng, background)
             losses.append(loss * 1e3)
             not_truncated += not truncated
             print(f"kill {i + 1:3d}: lost {loss * 1e3:6.1f} ms of data")
     p50, mx = statistics.median(losses), max(losses)
     print(f"\n{kills} SIGKILLs at {rate:.0f} Hz, flush_interval {flush_interval * 1e3:.0f} ms: "
-          f"lost data p50 {p50:.1f} ms, max {mx:.1f} ms; files read as truncated: {kills - not_truncated}/{kills}")
+          f"lost data p50 {p50:.1f} ms, max {mx:.1f} ms; files read as truncated: {kills - not_truncated}/{kills}"
+          f"{' (background recorder)' if background else ''}")
     print(f"README: SIGKILL mid-run loses p50 {p50:.0f} ms / max {mx:.0f} ms of data "
           f"({kills} kills, 1 kHz, flush every {flush_interval * 1e3:.0f} ms; bench/bench_recording_kill.py kill)")
 
@@ -237,6 +251,7 @@ def main() -> None:
     k.add_argument("--rate", type=float, default=1000.0)
     k.add_argument("--flush-interval", type=float, default=0.05)
     k.add_argument("--seed", type=int, default=1)
+    k.add_argument("--background", action="store_true", help="record through BackgroundRecorder, as sessions do")
     c = sub.add_parser("cycle")
     c.add_argument("--cycles", type=int, default=20000)
     c.add_argument("--repeat", type=int, default=3)
@@ -246,13 +261,14 @@ def main() -> None:
     ch.add_argument("--rate", type=float, default=1000.0)
     ch.add_argument("--flush-interval", type=float, default=0.05)
     ch.add_argument("--duration", type=float, default=10.0)
+    ch.add_argument("--background", action="store_true")
     a = ap.parse_args()
     if a.what == "kill":
-        run_kills(a.kills, a.rate, a.flush_interval, a.seed)
+        run_kills(a.kills, a.rate, a.flush_interval, a.seed, a.background)
     elif a.what == "cycle":
         run_cycle(a.cycles, a.repeat)
     else:
-        child(a.out, a.side, a.rate, a.flush_interval, a.duration)
+        child(a.out, a.side, a.rate, a.flush_interval, a.duration, a.background)
 
 
 if __name__ == "__main__":

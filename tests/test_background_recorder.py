@@ -71,3 +71,45 @@ def test_recorder_dying_mid_run_ends_the_session_with_drives_disabled(tmp_path):
             assert all(d.state != "OPERATION ENABLED" for d in drives)
             with pytest.raises(RecordingError):
                 sess.recorder.close()
+
+
+CHILD = """
+import sys, time
+from hicdev.recording.background import BackgroundRecorder
+rec = BackgroundRecorder(sys.argv[1], flush_interval=0.05)
+ch = rec.define_channel('/x', {'a': 'm'})
+t0 = time.monotonic()
+k = 0
+while True:
+    t = time.monotonic() - t0
+    rec.frame(t, 0x080, b'', False)
+    ch.write(t, (t,))
+    rec.tick(t)
+    if k == 200:
+        print('running', flush=True)
+    k += 1
+    time.sleep(0.001)
+"""
+
+
+def test_killed_controller_leaves_a_complete_file(tmp_path):
+    """SIGKILL of the recording process: the recorder child finishes the file (not truncated)."""
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "k.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "running"
+        time.sleep(0.3)
+    finally:
+        proc.kill()
+        proc.wait()
+    deadline = time.monotonic() + 15
+    rec = read_recording(out)
+    while rec.truncated and time.monotonic() < deadline:
+        time.sleep(0.1)
+        rec = read_recording(out)
+    assert not rec.truncated
+    assert len(rec.channels["/x"]["t"]) > 200
