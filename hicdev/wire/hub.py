@@ -75,11 +75,18 @@ class HubBus(can.BusABC):
             self._queue.append(msg)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        clock = self.hub.clock
-        if clock is not None and msg.timestamp == 0.0:
-            msg.timestamp = clock()
+        hub = self.hub
+        if hub.clock is not None and msg.timestamp == 0.0:
+            msg.timestamp = hub.clock()
         msg.channel = self.channel
-        self.hub.deliver(self, msg)
+        # Hub.deliver, inlined: this runs for every frame of a lockstep run.
+        for ep in hub.endpoints:
+            if ep is self and not self.receive_own_messages:
+                continue
+            if ep._handler is not None:
+                ep._handler(msg)
+            else:
+                ep._queue.append(msg)
 
     def _recv_internal(self, timeout: float | None):
         if self._queue:
