@@ -33,7 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hicdev.recording.reader import Recording, read_recording
+from hicdev.recording import reader as _reader
+from hicdev.recording import schemas as _schemas
+from hicdev.recording.reader import Recording
 
 from .fji import Trial
 
@@ -45,6 +47,41 @@ PRE_GO_S = 0.2  # s of rest before the go cue kept in a dynamic trial
 _DEFAULT_ADMITTANCE = {"mass": [5.0, 5.0], "damping": [20.0, 20.0], "handle_mass": [0.3, 0.3]}
 _DEFAULT_FORCE_AXES = {"map": [0, 1], "sign": [1, 1]}
 _WRENCH = ("fx", "fy", "fz", "mx", "my", "mz")
+#: the topics the analysis reads; the raw CAN frames (most of a file) are skipped undecoded
+TOPICS = ("/axes", "/force", "/admittance", TWIN_TOPIC)
+
+
+class _Subset(_reader._Collect):
+    """Keeps the events and the analysis topics of a recording (the reader's own record walk)."""
+
+    def channel(self, cid, schema_id, topic, encoding, metadata):
+        if topic in TOPICS or topic == _schemas.EVENTS_TOPIC:
+            super().channel(cid, schema_id, topic, encoding, metadata)
+
+    def message(self, cid, seq, log_time, publish_time, data):
+        times = self.times.get(cid)
+        if times is not None:
+            times.append(log_time)
+            self.payloads[cid].append(data)
+
+
+def read_recording(path: str | Path) -> Recording:
+    """The events, metadata and analysis channels of a recording (also a killed one), as arrays."""
+    sink = _Subset()
+    walk = _reader._walk_file(path, sink)
+    problems = list(walk.problems)
+    channels, units, events = {}, {}, []
+    for cid, (topic, encoding, md) in sink.channels.items():
+        decoded = _reader._loads_all(sink.payloads[cid], topic, problems)
+        if topic == _schemas.EVENTS_TOPIC:
+            for lt, ev in zip(sink.times[cid], decoded):
+                if isinstance(ev, dict):
+                    events.append({"t": lt / 1e9, "kind": ev.pop("kind", ""), **ev})
+        else:
+            channels[topic], units[topic] = _reader._decode_channel(topic, md, sink.times[cid], decoded)
+    events.sort(key=lambda e: e["t"])
+    return Recording(str(path), sink.meta, _reader.Frames.empty(), channels, units, {}, events, walk.truncated,
+                     problems)
 
 
 class RecordingError(ValueError):

@@ -37,6 +37,11 @@ from .recordings import SessionData, arm_lengths_of
 T_EST_STATIC = 0.400
 T_EST_DYNAMIC = 0.115
 WINDOW = 20
+#: hicdev's admittance (controllers/admittance.py) adds M_handle x'' to the sensor force, so the
+#: force of the handle on the hand is u_pert - u_adm: the M_handle x'' term of eq. 4.12 is
+#: already inside u_adm and is not subtracted again (0); the thesis' admittance, fed the bare
+#: sensor force, needs it (1).
+ADMITTANCE_HANDLE_TERM = 0.0
 #: Table 4.1 (simulation): averaged NRMSEs of FJI, %; Table 4.3 is quoted in docs/chapter4.md
 THESIS_NRMSE_FJI = {"dx": 1.33, "dv": 1.60, "da": 0.71, "du": 3.04}
 
@@ -85,7 +90,8 @@ def analyze_sessions(static: SessionData, dynamic: SessionData, *, arm_lengths: 
         raise ValueError("the recordings carry no participant arm lengths (no ground truth): give them "
                          "(--arm-lengths L1 L2, metres)")
     adm = dynamic.admittance
-    m_adm, d_adm, m_h = _diag(adm["mass"]), _diag(adm["damping"]), _diag(adm["handle_mass"])
+    m_adm, d_adm = _diag(adm["mass"]), _diag(adm["damping"])
+    m_h = _diag(adm["handle_mass"]) * ADMITTANCE_HANDLE_TERM
     m_h_static = _diag(static.admittance["handle_mass"])
     cutoffs, esd = session_cutoffs(dynamic.trials, m_h)
     true_pi = None
@@ -122,7 +128,8 @@ def _true_variationals(session: SessionData, interaction: Interaction, arm, T_es
 
 def _truth_fit(static: SessionData, dynamic: SessionData, arm, true_pi: np.ndarray, window: int) -> TruthFit:
     adm = dynamic.admittance
-    inter = Interaction(_diag(adm["handle_mass"]), _diag(adm["mass"]), _diag(adm["damping"]), "admittance")
+    inter = Interaction(_diag(adm["handle_mass"]) * ADMITTANCE_HANDLE_TERM, _diag(adm["mass"]),
+                        _diag(adm["damping"]), "admittance")
     parts = [NormalEquations.from_variational(v) for v in _true_variationals(dynamic, inter, arm, T_EST_DYNAMIC)]
     fits = [fit_impedance(NormalEquations.total(parts[w:w + window]), true_pi) for w in range(len(parts) - window + 1)]
     d = np.array([f.D for f in fits])
