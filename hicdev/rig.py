@@ -33,6 +33,7 @@ class EmulatedRig:
         from hicdev.emulators.node import LockstepHost, ThreadedHost
 
         url = bus_url or config.rig.bus
+        self.ground_truth = None  # set by LinearAxesRig once its drivers exist (validation only)
         self.sim = LinearAxesSim(config, participant)
         hub = lockstep and parse_bus(url).interface in ("virtual", "hicdev-lockstep")
         bus = open_bus(url, lockstep=hub)
@@ -79,6 +80,11 @@ class LinearAxesRig:
             self.force = Jr3Sensor(self.port, j.node_id, "jr3",
                                    id_map=id_map_named(j.firmware),
                                    cutoff_hz=j.cutoff_hz, events=self._event)
+            if self.emulator is not None:
+                # Validation only: the unperturbed twins and true impedances of an emulated rig.
+                from hicdev.emulators.ground_truth import ground_truth_for
+
+                self.emulator.ground_truth = ground_truth_for(self.emulator, config, self.axes)
         except Exception:
             self.close()
             raise

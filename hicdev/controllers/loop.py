@@ -22,9 +22,15 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from hicdev.wire.port import CanPort
 
-SYNC_ID = 0x080
+
+class CyclePort(Protocol):
+    """What the loop needs of the bus side (hicdev.wire.port.CanPort is one)."""
+
+    now: Callable[[], float]
+
+    def sync(self) -> None: ...                    # start a cycle: every synchronous device answers
+    def poll(self, timeout: float = 0.0) -> int: ...  # hand what has arrived to the drivers
 
 
 class CycleApp(Protocol):
@@ -128,7 +134,7 @@ class LoopStats:
 class ControlLoop:
     """Runs cycles of SYNC, read, check, compute, write over one port."""
 
-    def __init__(self, port: CanPort, devices: list, safety, app: CycleApp, clock,
+    def __init__(self, port: CyclePort, devices: list, safety, app: CycleApp, clock,
                  on_cycle_end: Callable[[float], None] | None = None, max_missed: int | None = None):
         self.port = port
         self.devices = devices
@@ -178,7 +184,7 @@ class ControlLoop:
     def step(self) -> None:
         """One cycle."""
         self.t = self.t_start + self.clock.wait(self.k)
-        self.port.send(SYNC_ID, b"")
+        self.port.sync()
         answered = self._wait_answers()
         for d in self.devices:
             d.read()

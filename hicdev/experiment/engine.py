@@ -44,20 +44,12 @@ TWIN_TOPIC = "/truth/twin"
 #: plus the Savitzky-Golay half window)
 TWIN_MARGIN = 0.3
 TWIN_MIN = 0.5
-_UNSET = object()
 
 
 def ground_truth_of(session: Session):
     """The emulated rig's validation-only ground truth, or None (a real rig never has one)."""
     emu = getattr(session.rig, "emulator", None)
-    if emu is None:
-        return None
-    gt = getattr(emu, "ground_truth", _UNSET)
-    if gt is _UNSET:  # the composition root does not build it: ask the emulator package (emulated rigs only)
-        from hicdev.emulators.ground_truth import ground_truth_for
-
-        gt = ground_truth_for(emu, session.config, session.rig.axes)
-    return gt
+    return getattr(emu, "ground_truth", None)
 
 
 # -- perturbation profiles, precomputed per angle --------------------------------

@@ -21,6 +21,8 @@ import can
 
 from hicdev.wire.frames import data_frame
 
+SYNC_ID = 0x080
+
 Handler = Callable[[can.Message], None]
 Tap = Callable[[float, int, bytes, bool], None]  # (time, arbitration id, data, received?)
 
@@ -65,6 +67,10 @@ class CanPort:
             self.bus.send(msg)
         except can.CanError as exc:
             raise can.CanOperationError(f"send of 0x{arb_id:03X}#{bytes(data).hex().upper()} failed: {exc}") from exc
+
+    def sync(self) -> None:
+        """The CANopen SYNC (0x080, no data): synchronous PDOs and the JR3 answer it."""
+        self.send(SYNC_ID, b"")
 
     # -- receiving -----------------------------------------------------
     def _tap_arrived(self) -> None:
