@@ -160,31 +160,41 @@ class RigConfig(_Strict):
         return self.model_copy(update={"rig": self.rig.model_copy(update={"bus": bus})})
 
 
-def _format(path: str, exc: ValidationError) -> str:
+def format_validation(path: str, exc: ValidationError, tags: tuple[str, ...] = ("hand", "arm")) -> str:
+    """One ``file: field: reason`` line per error (``tags`` are union discriminators, not fields)."""
     lines = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in ("hand", "arm"))) or "(file)"
+        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in tags))
         msg = err["msg"].removeprefix("Value error, ")
-        lines.append(f"{path}: {loc}: {msg}")
+        if not loc and ": " in msg and msg.split(": ", 1)[0].count(" ") == 0:
+            loc, msg = msg.split(": ", 1)  # a cross-field check that names its own field
+        lines.append(f"{path}: {loc or '(file)'}: {msg}")
     return "\n".join(lines)
 
 
-def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
+def parse_toml(text: str, source: str, model: type[BaseModel], tags: tuple[str, ...] = ("hand", "arm")):
+    """Validate TOML text as ``model``; the result keeps ``source`` and ``text``."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
     try:
-        cfg = RigConfig.model_validate(data)
+        obj = model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format(source, exc)) from None
-    return cfg.model_copy(update={"source": source, "text": text})
+        raise ConfigError(format_validation(source, exc, tags)) from None
+    return obj.model_copy(update={"source": source, "text": text})
+
+
+def read_text(path: str | Path, what: str) -> str:
+    try:
+        return Path(path).read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read {what}: {exc.strerror}") from None
+
+
+def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
+    return parse_toml(text, source, RigConfig)
 
 
 def load_rig(path: str | Path) -> RigConfig:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read rig file: {exc.strerror}") from None
-    return parse_rig(text, str(path))
+    return parse_rig(read_text(path, "rig file"), str(path))

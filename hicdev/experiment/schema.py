@@ -19,13 +19,12 @@ that need the rig file (force limit, workspace).
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from hicdev.config import ArmConfig, ConfigError, RigConfig
+from hicdev.config import ArmConfig, ConfigError, RigConfig, parse_toml, read_text
 
 #: the thesis's angle set Phi_pert = {(pi/12) k | k = 1..24 without 6, 12, 18, 24}, in degrees
 THESIS_ANGLES_DEG = tuple(15.0 * k for k in range(1, 25) if k % 6 != 0)
@@ -212,36 +211,12 @@ def _dynamic_counts(task: DynamicTask, pert: ForcePerturbationSpec) -> None:
 _TAGS = {"static", "dynamic", "position", "force"}
 
 
-def _format(path: str, exc: ValidationError) -> str:
-    lines = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in _TAGS))
-        msg = err["msg"].removeprefix("Value error, ")
-        if not loc and ": " in msg and msg.split(": ", 1)[0].count(" ") == 0:
-            loc, msg = msg.split(": ", 1)  # a cross-field check that names its own field
-        lines.append(f"{path}: {loc or '(file)'}: {msg}")
-    return "\n".join(lines)
-
-
 def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolFile:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
-    try:
-        proto = ProtocolFile.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(_format(source, exc)) from None
-    return proto.model_copy(update={"source": source, "text": text})
+    return parse_toml(text, source, ProtocolFile, tuple(_TAGS))
 
 
 def load_protocol(path: str | Path) -> ProtocolFile:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read protocol file: {exc.strerror}") from None
-    return parse_protocol(text, str(path))
+    return parse_protocol(read_text(path, "protocol file"), str(path))
 
 
 def handle_origin(proto: ProtocolFile, rig: RigConfig) -> Point:

@@ -27,7 +27,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, Sequence
 
-from hicdev.recording.writer import Recorder, _check_metadata, _event_json, _ns
+from hicdev.recording.writer import Recorder, _check_metadata, encode_event
 
 
 class RecordingError(RuntimeError):
@@ -179,13 +179,7 @@ class BackgroundRecorder:
 
     def event(self, t: float, kind: str, **fields: Any) -> None:
         self._check_open()
-        if not isinstance(kind, str) or not kind:
-            raise ValueError(f"event kind must be a non-empty str, got {kind!r}")
-        try:
-            payload = _event_json(kind, fields)
-        except TypeError as exc:
-            raise TypeError(f"event {kind!r}: {exc}") from None
-        self._events.append((_ns(t), payload))
+        self._events.append(encode_event(t, kind, fields))
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._check_open()

@@ -447,6 +447,16 @@ def _check_metadata(name: Any, values: Any) -> None:
                             f"(convert numbers with str())")
 
 
+def encode_event(t: float, kind: str, fields: dict[str, Any]) -> tuple[int, bytes]:
+    """An /events message: (log time in ns, JSON payload); clear errors for a bad kind or field."""
+    if not isinstance(kind, str) or not kind:
+        raise ValueError(f"event kind must be a non-empty str, got {kind!r}")
+    try:
+        return _ns(t), _event_json(kind, fields)
+    except TypeError as exc:
+        raise TypeError(f"event {kind!r}: {exc}") from None
+
+
 class Recorder:
     """One run, one MCAP file. See the module docstring and docs/recording.md."""
 
@@ -529,13 +539,7 @@ class Recorder:
     def event(self, t: float, kind: str, **fields: Any) -> None:
         """A run event on /events (written at the next flush, in order)."""
         self._check_open()
-        if not isinstance(kind, str) or not kind:
-            raise ValueError(f"event kind must be a non-empty str, got {kind!r}")
-        try:
-            payload = _event_json(kind, fields)
-        except TypeError as exc:
-            raise TypeError(f"event {kind!r}: {exc}") from None
-        self._events.append((_ns(t), payload))
+        self._events.append(encode_event(t, kind, fields))
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         self._check_open()

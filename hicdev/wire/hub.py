@@ -33,15 +33,6 @@ class Hub:
         # (in lockstep the recording stamps frames with control time anyway).
         self.clock: Callable[[], float] | None = None
 
-    def deliver(self, sender: "HubBus", msg: can.Message) -> None:
-        for ep in self.endpoints:
-            if ep is sender and not ep.receive_own_messages:
-                continue
-            if ep._handler is not None:
-                ep._handler(msg)
-            else:
-                ep._queue.append(msg)
-
 
 def get_hub(channel: object) -> Hub:
     with _hubs_lock:
@@ -79,7 +70,7 @@ class HubBus(can.BusABC):
         if hub.clock is not None and msg.timestamp == 0.0:
             msg.timestamp = hub.clock()
         msg.channel = self.channel
-        # Hub.deliver, inlined: this runs for every frame of a lockstep run.
+        # Hand the frame to every other endpoint now (this runs for every frame).
         for ep in hub.endpoints:
             if ep is self and not self.receive_own_messages:
                 continue
