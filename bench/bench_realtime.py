@@ -1,6 +1,6 @@
 """Benchmark (b): real-time 1 kHz control, hicdev against a bare python-can loop, in one run.
 
-    .venv/bin/python bench/bench_realtime.py [--seconds 60] [--fifo 0]
+    .venv/bin/python bench/bench_realtime.py [--seconds 60] [--segment 10] [--fifo 0]
 
 Both loops use the same clock (sleep to 200 us before the deadline, then
 spin) on python-can's virtual bus with the device side on its own thread:
@@ -9,9 +9,12 @@ spin) on python-can's virtual bus with the device side on its own thread:
 - hicdev: the full admittance session on the emulated linear-axes rig (two
   CiA 402 drive emulators, the JR3 emulator, the hand model), recording on.
 
-Printed for each: achieved rate, p50/p99 period error, overruns (a SYNC more
-than a period late) and CPU share (process CPU time / wall time, both threads).
-The machine stalls at random for up to 100 ms; compare the two within a run.
+Printed for each: achieved rate, p50/p99 period error, overruns (deadlines
+skipped after a stall) and CPU share (CPU time / wall time: both threads, and
+for hicdev the recorder process too). The machine stalls at random for up to
+100 ms and its stalls come and go over minutes, so the two loops run in
+alternating segments (``--segment`` seconds each, ``--seconds`` in all for
+each loop) and the statistics pool each loop's segments.
 Goals (issue 2): hicdev p99 <= 1.5x bare p99, CPU share <= 2x bare.
 """
 
@@ -26,6 +29,7 @@ import threading
 import time
 
 import can
+import numpy as np
 
 from hicdev.config import load_rig
 from hicdev.controllers.loop import RealTimeClock
@@ -72,20 +76,27 @@ def bare_loop(seconds: float, period: float = 0.001, fifo: int = 0) -> dict:
     th.join(1)
     ctl.shutdown()
     dev.shutdown()
-    st = clock.stats()
-    st.update(cpu_share=cpu / wall, late_answers=late, wall_s=wall)
-    return st
+    return {"errors": clock.errors[: clock.n].copy(), "overruns": clock.overruns, "late": late,
+            "wall": wall, "cpu": cpu, "span": clock.t_last - clock.t_first, "cycles": clock.n}
 
 
-def hicdev_loop(seconds: float, rig: str, fifo: int = 0) -> dict:
-    cfg = load_rig(rig)
+def hicdev_loop(seconds: float, cfg, fifo: int = 0) -> dict:
     out = os.path.join(tempfile.mkdtemp(), "rt.mcap")
     sess = run_admittance(cfg, seconds, lockstep=False, seed=1, out=out, fifo_priority=fifo)
-    s = sess.loop.stats
-    st = dict(s.clock)
-    st.update(cpu_share=s.cpu_s / s.wall_s, late_answers=s.late_answers, wall_s=s.wall_s,
-              safety_stop=str(sess.safety.stop))
-    return st
+    s, clock = sess.loop.stats, sess.clock
+    return {"errors": clock.errors[: clock.n].copy(), "overruns": clock.overruns, "late": s.late_answers,
+            "wall": s.wall_s, "cpu": s.cpu_s + sess.recorder.child_cpu_s, "span": clock.t_last - clock.t_first,
+            "cycles": clock.n, "stop": sess.safety.stop}
+
+
+def pool(parts: list[dict]) -> dict:
+    e = np.abs(np.concatenate([p["errors"] for p in parts]))
+    span = sum(p["span"] for p in parts)
+    return {"achieved_rate_hz": sum(p["cycles"] - 1 for p in parts) / span,
+            "p50_error_us": float(np.percentile(e, 50) * 1e6), "p99_error_us": float(np.percentile(e, 99) * 1e6),
+            "max_error_us": float(e.max() * 1e6), "overruns": sum(p["overruns"] for p in parts),
+            "late_answers": sum(p["late"] for p in parts),
+            "cpu_share": sum(p["cpu"] for p in parts) / sum(p["wall"] for p in parts)}
 
 
 def fmt(name: str, st: dict) -> str:
@@ -96,20 +107,27 @@ def fmt(name: str, st: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--seconds", type=float, default=60.0, help="seconds of each loop in all")
+    ap.add_argument("--segment", type=float, default=10.0, help="seconds per alternating segment")
     ap.add_argument("--rig", default="rigs/linear-axes.toml")
     ap.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority for both loops (root), 0 = off")
     args = ap.parse_args()
-    bare = bare_loop(args.seconds, fifo=args.fifo)
-    print(fmt("bare", bare), flush=True)
-    hic = hicdev_loop(args.seconds, args.rig, fifo=args.fifo)
-    print(fmt("hicdev", hic), flush=True)
-    if hic.get("safety_stop") not in (None, "None"):
-        print(f"hicdev run ended with a safety stop: {hic['safety_stop']}")
-    r99 = hic["p99_error_us"] / bare["p99_error_us"]
-    rcpu = hic["cpu_share"] / bare["cpu_share"]
-    print(f"RESULT real time {args.seconds:.0f} s at 1 kHz: p99 ratio {r99:.2f} (goal <= 1.5), "
-          f"CPU ratio {rcpu:.2f} (goal <= 2.0)")
+    cfg = load_rig(args.rig)
+    bare, hic = [], []
+    for i in range(max(1, round(args.seconds / args.segment))):
+        bare.append(bare_loop(args.segment, fifo=args.fifo))
+        hic.append(hicdev_loop(args.segment, cfg, fifo=args.fifo))
+        if hic[-1]["stop"] is not None:
+            print(f"segment {i + 1}: hicdev run ended with a safety stop: {hic[-1]['stop']}")
+        print(f"segment {i + 1}: bare p99 {np.percentile(np.abs(bare[-1]['errors']), 99) * 1e6:.0f} us, "
+              f"hicdev p99 {np.percentile(np.abs(hic[-1]['errors']), 99) * 1e6:.0f} us", flush=True)
+    b, h = pool(bare), pool(hic)
+    print(fmt("bare", b))
+    print(fmt("hicdev", h))
+    r99 = h["p99_error_us"] / b["p99_error_us"]
+    rcpu = h["cpu_share"] / b["cpu_share"]
+    print(f"RESULT real time {args.seconds:.0f} s per loop at 1 kHz ({args.segment:.0f} s segments, alternating): "
+          f"p99 ratio {r99:.2f} (goal <= 1.5), CPU ratio {rcpu:.2f} (goal <= 2.0)")
     sys.exit(0)
 
 

@@ -8,12 +8,14 @@ and stage set-points; write them; record. Frames cross the bus in both modes.
   wall clock, the loop just waits for the answers (the emulated rig advances
   exactly one period per SYNC). As fast as the CPU allows; deterministic.
 - :class:`RealTimeClock`: SYNC on a wall-clock deadline (sleep, then spin the
-  last ``spin`` seconds); the period error of every SYNC is kept and late
-  cycles are counted as overruns.
+  last ``spin`` seconds); the period error of every SYNC is kept. After a
+  stall the missed deadlines are skipped (and counted as overruns) instead of
+  catching up with a burst of SYNCs.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 import time
@@ -68,11 +70,17 @@ class RealTimeClock:
         self.n = 0
         self.overruns = 0
         self.t0 = 0.0
+        self.t_first = self.t_last = 0.0
 
     def start(self) -> None:
         # A short GIL switch interval keeps the other threads (emulator) from
         # holding the controller off for milliseconds (performance.md).
         sys.setswitchinterval(5e-4)
+        # Everything built so far (drivers, object dictionaries, models) is
+        # long-lived: keep it out of the collector so no full collection walks
+        # it in the middle of a cycle.
+        gc.collect()
+        gc.freeze()
         if self.fifo_priority and hasattr(os, "sched_setscheduler"):
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
@@ -91,10 +99,17 @@ class RealTimeClock:
                 break
         err = now - deadline
         if err > self.period:
-            self.overruns += 1
+            # Overrun (a stall): skip the deadlines already missed rather than
+            # send a burst of late SYNCs to catch up; each skipped one counts.
+            missed = int(err / self.period)
+            self.t0 += missed * self.period
+            self.overruns += missed
         if self.n >= len(self.errors):
             self.errors = np.concatenate([self.errors, np.zeros(len(self.errors))])
         self.errors[self.n] = err
+        if self.n == 0:
+            self.t_first = now
+        self.t_last = now
         self.n += 1
         return k * self.period
 
@@ -106,14 +121,14 @@ class RealTimeClock:
         e = np.abs(self.errors[: self.n])
         if not len(e):
             return {"cycles": 0}
-        elapsed = self.n * self.period
+        span = self.t_last - self.t_first
         return {
             "cycles": self.n,
             "p50_error_us": float(np.percentile(e, 50) * 1e6),
             "p99_error_us": float(np.percentile(e, 99) * 1e6),
             "max_error_us": float(e.max() * 1e6),
             "overruns": self.overruns,
-            "achieved_rate_hz": self.n / (elapsed + float(self.errors[self.n - 1])) if elapsed else 0.0,
+            "achieved_rate_hz": (self.n - 1) / span if span > 0 else 0.0,
         }
 
 

@@ -234,4 +234,10 @@ class BackgroundRecorder:
 
 
 if __name__ == "__main__":
+    # Below the control loop's priority: the writer uses idle CPU and never
+    # preempts the controller (or the emulator thread) near a deadline.
+    try:
+        os.nice(10)
+    except OSError:
+        pass
     _serve(Connection(int(sys.argv[1])))
