@@ -123,9 +123,15 @@ class LockstepHost(_Host):
 
 
 class ThreadedHost(_Host):
-    """Nodes served by a receive thread; timers on the wall clock, or on SYNCs when ``lockstep``."""
+    """Nodes served by a receive thread; timers on the wall clock, or on SYNCs when ``lockstep``.
 
-    def __init__(self, bus, sim, lockstep: bool = False, tick_period: float = 0.001):
+    Timers are ticked after every frame and at least every ``tick_period`` s
+    when the bus is quiet; under 1 kHz SYNC the quiet-bus wake-ups never
+    happen, so the thread wakes only when there is work (less GIL contention
+    with the controller).
+    """
+
+    def __init__(self, bus, sim, lockstep: bool = False, tick_period: float = 0.005):
         super().__init__(bus, sim)
         self.lockstep = lockstep
         self.tick_period = tick_period

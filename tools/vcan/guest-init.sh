@@ -80,9 +80,19 @@ mount -t sysfs sysfs "$NEWROOT/sys" || fail "cannot mount sysfs in the chroot"
 mount -t devtmpfs devtmpfs "$NEWROOT/dev" || fail "cannot mount /dev in the chroot"
 mkdir -p "$NEWROOT/dev/pts" "$NEWROOT/dev/shm"
 mount -t devpts devpts "$NEWROOT/dev/pts" || fail "cannot mount devpts in the chroot"
+# A tmpfs over a folder that holds the checkout would hide it (CI may clone
+# under /tmp): such a folder stays the host's, read-only, and TMPDIR points
+# into /run instead.
+SCRATCH=
 for dir in /tmp /run /var/tmp /dev/shm; do
+    case "$REPO/" in
+        "$dir"/*) say "not mounting a tmpfs on $dir: it holds $REPO"; continue ;;
+    esac
     mount -t tmpfs -o mode=1777,size=256m tmpfs "$NEWROOT$dir" || fail "cannot mount tmpfs on $dir"
+    [ -n "$SCRATCH" ] || SCRATCH=$dir
 done
+[ -n "$SCRATCH" ] || fail "no writable tmpfs for TMPDIR (the checkout $REPO lies under all of them)"
+[ "$SCRATCH" = /tmp ] || { SCRATCH=$SCRATCH/hicdev-tmp; mkdir -p "$NEWROOT$SCRATCH"; chmod 1777 "$NEWROOT$SCRATCH"; }
 # The job folder at its host path, so anything written there reaches the host.
 mkdir -p "$NEWROOT$JOB_DIR" 2>/dev/null  # exists unless it lies under a tmpfs above
 mount -o bind /job "$NEWROOT$JOB_DIR" || fail "cannot bind the job share to $JOB_DIR"
@@ -90,7 +100,7 @@ mount -o bind /job "$NEWROOT$JOB_DIR" || fail "cannot bind the job share to $JOB
 in_root() {
     chroot "$NEWROOT" /usr/bin/env -i \
         PATH="${PY%/*}:/usr/local/bin:/usr/bin:/bin:/usr/sbin:/sbin" \
-        HOME=/tmp TMPDIR=/tmp PY_COLORS=0 MPLCONFIGDIR=/tmp/matplotlib LANG=C.UTF-8 \
+        HOME="$SCRATCH" TMPDIR="$SCRATCH" PY_COLORS=0 MPLCONFIGDIR="$SCRATCH/matplotlib" LANG=C.UTF-8 \
         PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
         HICDEV_TIME_SLACK="$SLACK" HICDEV_VCAN="$VCAN" HICDEV_IN_VCAN_VM=1 \
         "$@"
