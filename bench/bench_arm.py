@@ -1,6 +1,6 @@
 """Benchmark of the neuromechanical arm (issue 3).
 
-    .venv/bin/python bench/bench_arm.py [--seconds 20] [--rig-seconds 20] [--rig rigs/linear-axes.toml]
+    .venv/bin/python bench/bench_arm.py [--seconds 20] [--rig-seconds 60] [--rig rigs/linear-axes.toml]
 
 Prints (best of --repeat runs, ratios of one run, never a fixed absolute time):
   1. ArmParticipant.step() cost per 1 ms control period (hold, reach, reference);
@@ -63,7 +63,7 @@ def rig_with_arm(rig_path: str, seconds: float) -> tuple[float, float, str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated s for the arm alone")
-    ap.add_argument("--rig-seconds", type=float, default=20.0, help="simulated s on the rig (0 = skip)")
+    ap.add_argument("--rig-seconds", type=float, default=60.0, help="simulated s on the rig (0 = skip)")
     ap.add_argument("--rig", default="rigs/linear-axes.toml")
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
