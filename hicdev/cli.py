@@ -72,7 +72,7 @@ def emulate(rig_kind: str, rig_file: str, bus: str | None, lockstep: bool, durat
     cfg = _load(rig_file, bus)
     try:
         emu = EmulatedRig(cfg, lockstep=lockstep)
-    except Exception as exc:
+    except Exception as exc:  # any failure to open the bus: say which bus and why
         raise click.ClickException(f"cannot serve on {cfg.rig.bus}: {exc}") from None
     ids = ", ".join(f"{n}=node {a.node_id}" for n, a in cfg.axes.items())
     click.echo(f"emulating {cfg.rig.name} on {cfg.rig.bus}: drives {ids}, JR3 node {cfg.jr3.node_id}"
@@ -114,10 +114,13 @@ def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | N
         from hicdev.devices import DeviceError
         from hicdev.recording.background import RecordingError
         from hicdev.session import run_admittance
+        from hicdev.wire.bus import BusError
 
         try:
             sess = run_admittance(cfg, duration, lockstep=lockstep, seed=seed, out=out, command=command,
                                   fifo_priority=fifo, on_session=lambda s: _estop_key_thread(s.safety))
+        except BusError as exc:
+            raise click.ClickException(str(exc)) from None
         except DeviceError as exc:
             raise click.ClickException(f"rig bring-up failed (drives disabled): {exc}") from None
         except RecordingError as exc:
@@ -136,9 +139,17 @@ def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | N
         if out:
             click.echo(f"recording: {out}", err=True)
         return
+    from hicdev.devices import DeviceError
     from hicdev.experiment.engine import run_protocol_cli
+    from hicdev.recording.background import RecordingError
+    from hicdev.wire.bus import BusError
 
-    run_protocol_cli(what, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command)
+    try:
+        run_protocol_cli(what, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command)
+    except BusError as exc:
+        raise click.ClickException(str(exc)) from None
+    except (DeviceError, RecordingError) as exc:
+        raise click.ClickException(f"session ended with the drives disabled: {exc}") from None
 
 
 @main.command()
@@ -148,7 +159,10 @@ def inspect(recording: str, as_json: bool) -> None:
     """Summarise a recording: channels, message counts, rates, duration, events."""
     from hicdev.recording.summary import format_summary, summarize
 
-    summary = summarize(recording)
+    try:
+        summary = summarize(recording)
+    except (ValueError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
     click.echo(json.dumps(summary, indent=2, default=str) if as_json else format_summary(summary))
 
 
@@ -166,7 +180,10 @@ def export_candump(recording: str, output: str | None, interface: str) -> None:
     from hicdev.recording.candump import write_candump
     from hicdev.recording.reader import read_recording
 
-    rec = read_recording(recording)
+    try:
+        rec = read_recording(recording)
+    except (ValueError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
     if output:
         with open(output, "w") as fh:
             n = write_candump(rec, fh, interface=interface)

@@ -70,3 +70,18 @@ def test_model_arm_json_has_the_issue_keys():
     assert len(gt["bip"]) == 3
     assert len(gt["reach"]["D_q"]) == 2 and len(gt["reach"]["K_q"][0]) == 2
     assert len(gt["circle_high"]["D_x"]) == 2 and len(gt["circle_high"]["K_x"]) == 2
+
+
+def test_unopenable_bus_is_a_one_line_error():
+    res = CliRunner().invoke(main, ["run", "admittance", "--rig", str(RIG), "--bus", "socketcan:nosuchcan9",
+                                    "--duration", "0.1"])
+    assert res.exit_code == 1
+    assert "socketcan:nosuchcan9" in res.output and "cannot be opened" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_inspect_of_a_file_that_is_not_mcap(tmp_path):
+    f = tmp_path / "notes.txt"
+    f.write_text("hello")
+    res = CliRunner().invoke(main, ["inspect", str(f)])
+    assert res.exit_code == 1 and "not an MCAP file" in res.output
