@@ -72,13 +72,14 @@ def read_recording(path: str | Path) -> Recording:
     problems = list(walk.problems)
     channels, units, events = {}, {}, []
     for cid, (topic, encoding, md) in sink.channels.items():
-        decoded = _reader._loads_all(sink.payloads[cid], topic, problems)
         if topic == _schemas.EVENTS_TOPIC:
+            decoded = _reader._loads_all(sink.payloads[cid], topic, problems)
             for lt, ev in zip(sink.times[cid], decoded):
                 if isinstance(ev, dict):
                     events.append({"t": lt / 1e9, "kind": ev.pop("kind", ""), **ev})
         else:
-            channels[topic], units[topic] = _reader._decode_channel(topic, md, sink.times[cid], decoded)
+            channels[topic], units[topic] = _reader.decode_channel(topic, md, sink.times[cid],
+                                                                   sink.payloads[cid], problems)
     events.sort(key=lambda e: e["t"])
     return Recording(str(path), sink.meta, _reader.Frames.empty(), channels, units, {}, events, walk.truncated,
                      problems)

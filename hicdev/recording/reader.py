@@ -115,6 +115,11 @@ def _walk_records(buf: Any, start: int, end: int, sink: _Sink, log: _Log, where:
         if stop > end:
             log.add(f"{where}: record 0x{op:02x} at offset {pos} is cut off ({end - body} of {length} bytes present)")
             return "cut"
+        if op == OP_MESSAGE and length >= 22:  # the common case, kept free of calls and objects
+            cid, seq, lt, pt = _MSG.unpack_from(buf, body)
+            sink.message(cid, seq, lt, pt, bytes(buf[body + 22:stop]))
+            pos = stop
+            continue
         if op not in _KNOWN_OPS:
             log.add(f"{where}: unknown record opcode 0x{op:02x} at offset {pos} (damaged?); stopped there")
             return "cut"
@@ -377,8 +382,12 @@ def read_recording(path: str | Path) -> Recording:
         if encoding != "json":
             problems.append(f"{topic}: message encoding {encoding!r} is not decoded")
             continue
-        decoded = _loads_all(sink.payloads[cid], topic, problems)
         kind = md.get(schemas.META_KIND, "")
+        if kind not in ("frames", "events") and topic not in (schemas.FRAMES_TOPIC, schemas.EVENTS_TOPIC):
+            channels[topic], units[topic] = decode_channel(topic, md, times, sink.payloads[cid], problems)
+            descriptions[topic] = md.get(schemas.META_DESCRIPTION, "")
+            continue
+        decoded = _loads_all(sink.payloads[cid], topic, problems)
         if kind == "frames" or topic == schemas.FRAMES_TOPIC:
             frames = _decode_frames(decoded, problems)
             if len(frames):
@@ -387,15 +396,70 @@ def read_recording(path: str | Path) -> Recording:
             for lt, ev in zip(times, decoded):
                 if isinstance(ev, dict):
                     events.append({"t": lt / 1e9, "kind": ev.pop("kind", ""), **ev})
-        else:
-            cols, u = _decode_channel(topic, md, times, decoded)
-            channels[topic], units[topic] = cols, u
-            descriptions[topic] = md.get(schemas.META_DESCRIPTION, "")
     events.sort(key=lambda e: e["t"])
     start = min(starts) / 1e9 if starts else 0.0
     end = max(ends) / 1e9 if ends else 0.0
     return Recording(str(path), sink.meta, frames, channels, units, descriptions, events, walk.truncated,
                      problems, counts, start, end)
+
+
+_QUOTE, _COLON, _OPEN, _CLOSE, _COMMA, _SPACE = (ord(c) for c in '":{}, ')
+
+
+def _numeric_rows(payloads: list[bytes], fields: list[str]) -> np.ndarray | None:
+    """All payloads as an (n, fields) float array, if every value is a number (else None).
+
+    hicdev writes ``{"f1":v1,"f2":v2,...}`` in field order, so dropping the
+    keys and braces leaves a comma-separated list of numbers for numpy to
+    parse in one call: about 10x faster than json.loads and a dict per sample.
+    The first and last samples are checked against json.loads, so a payload
+    with its keys in another order (or a string value) takes the slow path.
+    """
+    if not payloads or not fields:
+        return None
+    # Blank out keys (everything between quotes, the quotes and the colon),
+    # braces and commas, vectorised; what is left is "v1 v2 ..." for numpy's
+    # C parser. A string value is blanked too, so the count check below fails.
+    buf = np.frombuffer(b",".join(payloads).replace(b"null", b"nan "), dtype=np.uint8).copy()
+    quote = buf == _QUOTE
+    inside = (np.cumsum(quote, dtype=np.uint8) & 1).view(bool)  # parity of quotes so far
+    blank = inside | quote | (buf == _COLON) | (buf == _OPEN) | (buf == _CLOSE) | (buf == _COMMA)
+    buf[blank] = _SPACE
+    flat = np.fromstring(buf.tobytes(), dtype=np.float64, sep=" ")  # stops at the first non-number
+    if flat.size != len(payloads) * len(fields):
+        return None
+    rows = flat.reshape(len(payloads), len(fields))
+    for i in (0, len(payloads) - 1):
+        try:
+            ref = json.loads(payloads[i])
+            want = [math.nan if ref.get(f) is None else float(ref[f]) for f in fields]
+        except (ValueError, TypeError, KeyError, AttributeError):
+            return None
+        if list(ref) != fields or not np.array_equal(rows[i], want, equal_nan=True):
+            return None
+    return rows
+
+
+def decode_channel(topic: str, md: dict[str, str], times: list[int], payloads: list[bytes],
+                   problems: list[str]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """A channel's payloads as columns: the numeric fast path when it applies, else JSON."""
+    if schemas.META_FIELDS in md:
+        fields = json.loads(md[schemas.META_FIELDS])
+        units = json.loads(md.get(schemas.META_UNITS, "{}"))
+        rows = _numeric_rows(payloads, fields)
+        if rows is not None:
+            t = np.array(times, dtype=np.int64)
+            cols = {"t": t / 1e9}
+            for j, f in enumerate(fields):
+                col = rows[:, j]
+                if not units.get(f) and np.all(np.isfinite(col)) and np.all(col == np.round(col)):
+                    col = col.astype(np.int64)  # state fields that hold integers (statuswords)
+                cols[f] = col
+            if np.any(np.diff(t) < 0):
+                order = np.argsort(t, kind="stable")
+                cols = {k: v[order] for k, v in cols.items()}
+            return cols, {f: units.get(f, "") for f in fields}
+    return _decode_channel(topic, md, times, _loads_all(payloads, topic, problems))
 
 
 def _decode_channel(topic: str, md: dict[str, str], times: list[int], decoded: list[Any]
