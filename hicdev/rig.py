@@ -118,12 +118,27 @@ class LinearAxesRig:
         return (self._sign[0] * w[self._map[0]], self._sign[1] * w[self._map[1]])
 
     def close(self) -> None:
-        for axis in getattr(self, "axes", []):
-            try:
-                axis.close()
-            except Exception:
-                pass
+        """Disable every drive (all are sent a stop first, so one slow axis delays no other), then let go.
+
+        Idempotent. A KeyboardInterrupt in the middle still reaches every axis
+        and is raised again at the end.
+        """
+        axes = getattr(self, "axes", [])
+        pending: BaseException | None = None
+        for step in ("stop", "close"):
+            for axis in axes:
+                try:
+                    axis.emergency_stop(disable_now=True) if step == "stop" else axis.close()
+                except Exception:
+                    pass  # best effort on a dead bus; the next axis still gets its stop
+                except BaseException as exc:  # Ctrl-C: finish the safe state first
+                    pending = pending or exc
+        self.axes = []
         if self.emulator is not None:
             self.emulator.close()
             self.emulator = None
-        self.port.close()
+        if self.port is not None:
+            self.port.close()
+            self.port = None
+        if pending is not None:
+            raise pending

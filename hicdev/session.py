@@ -52,7 +52,13 @@ class Session:
 
             make = BackgroundRecorder if background_recorder else Recorder
             self.recorder = make(str(out), metadata=self._metadata(command, extra_metadata))
-        self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
+        self.closed = False
+        try:
+            self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
+        except BaseException:
+            if self.recorder is not None:  # no rig, no recording: leave no writer process behind
+                self.recorder.close()
+            raise
         # Control time during bring-up: 0 in lockstep (deterministic recordings),
         # seconds since the session started in real time.
         if lockstep:
@@ -108,6 +114,10 @@ class Session:
         return app
 
     def close(self) -> None:
+        """Disable the drives, then finish the recording. Idempotent."""
+        if self.closed:
+            return
+        self.closed = True
         t = self.loop.t if self.loop else 0.0
         try:
             self.rig.close()
@@ -152,14 +162,15 @@ def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True,
     """
     sess = Session(config, lockstep=lockstep, seed=seed, out=out, participant=participant,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority)
-    try:
-        if on_session is not None:
-            on_session(sess)
-        sess.bring_up()
-        app = sess.admittance_app()
-        app.start()
-        loop = sess.make_loop(app)
-        with estop_on_signals(sess.safety):
+    # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
+    with estop_on_signals(sess.safety):
+        try:
+            if on_session is not None:
+                on_session(sess)
+            sess.bring_up()
+            app = sess.admittance_app()
+            app.start()
+            loop = sess.make_loop(app)
             stop_at = []
 
             def until():
@@ -170,6 +181,6 @@ def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True,
                 return False
 
             loop.run(duration, until=until)
-    finally:
-        sess.close()
+        finally:
+            sess.close()
     return sess

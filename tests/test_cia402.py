@@ -306,7 +306,7 @@ def test_quick_stop_and_disable_in_one_cycle_both_apply(bench):
     b.up()
     b.node.cart.velocity = 0.3
     b.cycle(3)
-    b.drv.emergency_stop()
+    b.drv.emergency_stop(disable_now=True)
     b.settle()
     assert b.node.state == "SWITCH ON DISABLED"  # before any further SYNC
     rpdos = [d for arb, d in b.sent if arb == 0x205]
@@ -533,3 +533,17 @@ def test_nmt_states_heartbeat_payload_and_reset_communication(wire):
     nmt_command(b.port, "reset node", NODE)
     b.settle()
     assert b.node.state == "SWITCH ON DISABLED" and b.sdo.read(0x2300) == 0
+
+
+def test_emergency_stop_ramps_a_moving_cart_to_rest_then_disables(bench):
+    """Quick stop alone: braked at the 0x6085 ramp (not coasting), then switch on disabled (0x605A = 2)."""
+    b = bench
+    b.up()
+    b.node.cart.velocity = 0.3
+    b.cycle(2)
+    b.drv.emergency_stop()
+    b.settle()
+    assert b.node.state == "QUICK STOP ACTIVE"
+    b.cycle(60)  # 0.3 m/s at 20 m/s^2: 15 ms
+    assert b.node.state == "SWITCH ON DISABLED"
+    assert abs(b.node.velocity) < 0.01

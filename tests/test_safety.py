@@ -218,3 +218,52 @@ def test_over_force_and_over_speed_stop_the_rig():
             assert all(s != ENABLED for s in emulated_states(sess))
         finally:
             sess.close()
+
+
+def test_a_stop_brakes_the_cart_on_the_ramp_instead_of_letting_it_coast():
+    sess = session(PassiveHand(mass=0.0, push=(15.0, 0.0)))
+    try:
+        probe, _ = start(sess)
+        sess.loop.run(2.0, until=lambda: sess.safety.stopped)
+        sess.loop.run(0.3)
+        k = first_stopped_cycle(probe)
+        v_stop = abs(probe.rows[k][2][0])
+        assert v_stop > 0.3  # it was moving fast when it left the workspace
+        states = [r[4][0] for r in probe.rows[k:]]
+        j = k + states.index("SWITCH ON DISABLED")
+        speeds = [abs(r[2][0]) for r in probe.rows[k:j + 1]]
+        assert max(speeds) <= v_stop + 0.01 and speeds[-1] < 0.02  # braked to rest, then disabled
+        assert probe.rows[j][0] - probe.rows[k][0] < sess.safety.ramp_timeout
+    finally:
+        sess.close()
+
+
+def test_admittance_starts_where_the_cart_is():
+    """Bring-up reads position actual: the first set-point holds the cart, it does not jump to 0."""
+    sess = session(PassiveHand(mass=0.0))
+    try:
+        for d, x in zip(sess.rig.emulator.sim.drives, (0.05, -0.03)):
+            d.cart.position = x
+        probe, app = start(sess)
+        assert app.adm.x == pytest.approx([0.05, -0.03], abs=2e-6)
+        sess.loop.run(0.2)
+        assert not sess.safety.stopped
+        assert [r for r in probe.rows[-1][1]] == pytest.approx([0.05, -0.03], abs=1e-4)
+    finally:
+        sess.close()
+
+
+def test_a_drive_put_in_nmt_stopped_is_still_disabled():
+    """NMT stop leaves CiA 402 enabled and silences PDO and SDO: the stop goes through pre-operational."""
+    sess = session()
+    try:
+        probe, _ = start(sess)
+        sess.loop.run(0.1)
+        sess.rig.port.send(0x000, bytes((0x02, 5)))  # NMT stop to node 5, as a stray tool might
+        sess.loop.run(0.5, until=lambda: sess.safety.stopped)
+        # The next heartbeat (100 ms) shows STOPPED; the stop is then resent via pre-operational.
+        sess.loop.run(0.3)
+        assert sess.safety.stopped
+        assert all(s != ENABLED for s in emulated_states(sess))
+    finally:
+        sess.close()

@@ -46,7 +46,7 @@ class LockstepClock:
         self.period = period
         self.answer_timeout = 2.0  # wall seconds; only a dead peer takes this long
 
-    def start(self) -> None:
+    def start(self, k: int = 0) -> None:
         pass
 
     def wait(self, k: int) -> float:
@@ -72,7 +72,8 @@ class RealTimeClock:
         self.t0 = 0.0
         self.t_first = self.t_last = 0.0
 
-    def start(self) -> None:
+    def start(self, k: int = 0) -> None:
+        """Cycle ``k`` (a loop that runs again goes on counting) is due one period from now."""
         # A short GIL switch interval keeps the other threads (emulator) from
         # holding the controller off for milliseconds (performance.md).
         sys.setswitchinterval(5e-4)
@@ -86,7 +87,7 @@ class RealTimeClock:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
             except (PermissionError, OSError):
                 self.fifo_priority = 0
-        self.t0 = time.perf_counter() + self.period
+        self.t0 = time.perf_counter() + self.period - k * self.period
 
     def wait(self, k: int) -> float:
         deadline = self.t0 + k * self.period
@@ -222,7 +223,7 @@ class ControlLoop:
 
     def run(self, duration: float | None = None, until: Callable[[], bool] | None = None) -> LoopStats:
         n = None if duration is None else int(round(duration / self.clock.period))
-        self.clock.start()
+        self.clock.start(self.k)
         w0, c0 = time.perf_counter(), time.process_time()
         start_k = self.k
         try:

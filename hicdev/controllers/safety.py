@@ -3,9 +3,13 @@
 Causes of a stop: a workspace breach, an over-force or over-speed, an E-stop
 (key, signal or API call, any thread), and every critical device event
 (heartbeat loss, drive fault or EMCY, JR3 saturation or a missing acknowledge,
-a cycle with no answer). A stop sends quick stop and then disable to every
-axis in the same cycle (the drives apply the controlword on receipt), and
-records why.
+a cycle with no answer). A stop sends quick stop to every axis in the same
+cycle (the drives apply the controlword on receipt): each drive brakes its
+cart on the quick-stop ramp and then disables itself, so nothing coasts into
+an end stop. A device fault disables at once instead (that drive cannot be
+trusted to brake). While stopped, every cycle checks the axes: one still
+OPERATION ENABLED (the stop frame was lost) is sent the stop again, and one
+not disabled within ``ramp_timeout`` is disabled outright.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ class Stop:
 
 class SafetySupervisor:
     def __init__(self, axes: list[Axis], workspace, max_force: float, max_velocity: float,
-                 on_event: Callable[[float, str, dict], None] | None = None):
+                 on_event: Callable[[float, str, dict], None] | None = None, ramp_timeout: float = 0.5):
         self.axes = axes
         self.workspace = [tuple(r) for r in workspace]
         self.max_force = max_force
@@ -36,6 +40,9 @@ class SafetySupervisor:
         self._pending: list[tuple[str, str]] = []
         self._lock = threading.Lock()
         self.warnings: list[DeviceEvent] = []
+        self.ramp_timeout = ramp_timeout  # s for a quick-stop ramp to end in switch on disabled
+        self._resend_at = 0.0
+        self._disabled_hard = False
 
     @property
     def stopped(self) -> bool:
@@ -67,6 +74,7 @@ class SafetySupervisor:
                 cause, msg = pending[0]
                 self.trigger(t, cause, msg)
         if self.stop is not None:
+            self._follow_up(t)
             return True
         for i, (lo, hi) in enumerate(self.workspace):
             if not lo <= position[i] <= hi:
@@ -83,20 +91,42 @@ class SafetySupervisor:
         return False
 
     def trigger(self, t: float, cause: str, message: str) -> None:
-        """Quick stop and disable every axis now; the first cause is the one kept."""
+        """Stop every axis now (quick stop; disable at once for a device fault); the first cause is kept."""
         if self.stop is None:
             self.stop = Stop(t, cause, message)
             self.on_event(t, "safety.stop", {"cause": cause, "message": message})
-        for axis in self.axes:
+            self._resend_at = t
+        self._stop_axes(t, self.axes, disable_now=cause == "device")
+
+    def _stop_axes(self, t: float, axes, disable_now: bool) -> None:
+        for axis in axes:
             try:
-                axis.emergency_stop()
+                axis.emergency_stop(disable_now=disable_now)
             except Exception as exc:  # a dead bus must not hide the other axes' stop
                 self.on_event(t, "safety.stop_failed", {"device": axis.name, "message": str(exc)})
+
+    def _follow_up(self, t: float) -> None:
+        """While stopped: resend a stop that did not arrive; disable what the ramp did not."""
+        if t < self._resend_at:
+            return
+        self._resend_at = t + 0.01  # at most every 10 ms
+        late = t - self.stop.time > self.ramp_timeout
+        still_enabled = [a for a in self.axes if a.state == "OPERATION ENABLED"]
+        if still_enabled and not late:
+            self.on_event(t, "safety.stop_resent", {"devices": ",".join(a.name for a in still_enabled)})
+            self._stop_axes(t, still_enabled, disable_now=False)
+        if not self._disabled_hard and late:
+            ramping = [a for a in self.axes if a.state in ("OPERATION ENABLED", "QUICK STOP ACTIVE")]
+            if ramping:
+                self.on_event(t, "safety.disable_after_ramp", {"devices": ",".join(a.name for a in ramping)})
+                self._stop_axes(t, ramping, disable_now=True)
+            self._disabled_hard = True
 
     def reset(self, t: float) -> None:
         """Explicit reset after a stop: clears the latch; enabling again is the caller's decision."""
         if self.stop is not None:
             self.on_event(t, "safety.reset", {"after": self.stop.cause})
         self.stop = None
+        self._disabled_hard = False
         with self._lock:
             self._pending.clear()

@@ -354,6 +354,7 @@ class CiA402Drive:
             raise DeviceError(f"{self.name}: cannot enable: remote bit 9 of statusword 0x{sw:04X} is clear, the "
                               "drive ignores the controlword (Copley desired state 0x2300 is not 30: call configure())")
         self._target_counts = self._read(0x6064)  # hold where the cart is
+        self._position = self._target_counts * self._inv_cpm  # so a controller starts from here, not 0
         if state == "QUICK STOP ACTIVE":
             state = self._transition(CW_DISABLE_VOLTAGE, ("SWITCH ON DISABLED",), "enable (leave quick stop)")
         if state == "NOT READY TO SWITCH ON":
@@ -377,14 +378,25 @@ class CiA402Drive:
         """Quick stop now (the drive ramps per 0x605A); does not wait."""
         self._command(CW_QUICK_STOP)
 
-    def emergency_stop(self) -> None:
-        """Quick stop and then disable voltage, both sent at once; never blocks on an answer."""
-        self._controlword = CW_DISABLE_VOLTAGE
+    def emergency_stop(self, disable_now: bool = False) -> None:
+        """Stop now; never blocks on an answer.
+
+        Quick stop: the drive ramps the cart to standstill at 0x6085 and then
+        disables itself (0x605A = 2), so a moving cart is braked, not let
+        coast. With ``disable_now`` disable voltage follows at once (motor
+        unpowered), for when the drive cannot be trusted to brake. The
+        controlword applies on receipt (RPDO1 is event-driven). A drive that
+        is not NMT operational gets NMT pre-operational first (a STOPPED
+        node serves no PDO and no SDO) and the controlword by SDO.
+        """
+        words = (CW_QUICK_STOP, CW_DISABLE_VOLTAGE) if disable_now else (CW_QUICK_STOP,)
+        self._controlword = words[-1]
         if self._started:
-            self._send(self._rpdo_cob, self._pack(CW_QUICK_STOP, self._target_counts))
-            self._send(self._rpdo_cob, self._pack(CW_DISABLE_VOLTAGE, self._target_counts))
-        else:  # not operational: unconfirmed expedited SDO downloads of 0x6040
-            for cw in (CW_QUICK_STOP, CW_DISABLE_VOLTAGE):
+            for cw in words:
+                self._send(self._rpdo_cob, self._pack(cw, self._target_counts))
+        else:  # not operational (NMT STOPPED behind our back, say): no PDO reaches it, SDO will
+            nmt_command(self.port, "pre-operational", self.node_id)
+            for cw in words:  # unconfirmed expedited SDO downloads of 0x6040
                 self._send(0x600 + self.node_id, bytes((0x2B, 0x40, 0x60, 0x00, cw & 0xFF, cw >> 8, 0, 0)))
 
     def fault_reset(self) -> None:
@@ -501,7 +513,7 @@ class CiA402Drive:
     def close(self) -> None:
         """Disable (best effort: never raises, also on a dead bus) and let go of the port."""
         try:
-            self.emergency_stop()
+            self.emergency_stop(disable_now=True)
             old = self.sdo.timeout
             self.sdo.timeout = min(old, 0.1)
             try:

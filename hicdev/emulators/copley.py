@@ -73,6 +73,7 @@ FAULTS: dict[int, tuple[int, int, str]] = {
     0x7305: (0x080, 0x80, "encoder"),
 }
 OVERCURRENT_TIME = 0.050  # s at the force limit before the I2t fault
+STANDSTILL = 0.002  # m/s: a quick-stop ramp ends when the cart is this slow
 
 # SDO abort codes (CiA 301).
 ABORT_TOGGLE = 0x05030000
@@ -259,6 +260,8 @@ class CopleyDriveNode(SyncedNode):
         """Switch the amplifier on: boot-up frame, NMT pre-operational, defaults from the EDS."""
         self._powered = True
         self._reset_application()
+        self._demand = self._x_prev = self._x_target = self.cart.position
+        self._update_feedback()  # the encoder reads where the cart is, before any SYNC
         self._reset_communication()
 
     def power_off(self) -> None:
@@ -361,6 +364,8 @@ class CopleyDriveNode(SyncedNode):
     def _on_sdo(self, data: bytes) -> None:
         if self._nmt == NMT_STOPPED:
             return
+        if self._motor == 0:
+            self._update_feedback()  # the encoder is live between SYNCs too (the cart may be pushed)
         if len(data) < 8:
             data = bytes(data) + bytes(8 - len(data))
         cmd = data[0]
@@ -834,7 +839,9 @@ class CopleyDriveNode(SyncedNode):
             x += v * h
             cart.step(h, kp * (x - cart.position) + kd * (v - cart.velocity), fext)
         self._ramp_v, self._x_target, self._demand = v, x, x
-        if v == 0.0:
+        # At the end of the ramp the loop holds the stop point until the cart
+        # has settled, as a drive waits for zero speed before it disables.
+        if v == 0.0 and abs(cart.velocity) < STANDSTILL:
             if self._qs_option <= 4:
                 self._go(SWITCH_ON_DISABLED)
             else:

@@ -400,11 +400,12 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
                    participant=participant)
     app = None
     w0 = time.perf_counter()
-    try:
-        sess.bring_up()
-        app = ProtocolApp(sess, proto, trials, origin=origin, progress=progress)
-        loop = sess.make_loop(app)
-        with estop_on_signals(sess.safety):
+    # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
+    with estop_on_signals(sess.safety):
+        try:
+            sess.bring_up()
+            app = ProtocolApp(sess, proto, trials, origin=origin, progress=progress)
+            loop = sess.make_loop(app)
             def until() -> bool:
                 if app.stopped_at is not None:
                     return loop.t - app.stopped_at >= stop_after_safety
@@ -414,13 +415,18 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
             except BaseException as exc:
                 app.abort(loop.t, f"error: {type(exc).__name__}: {exc}")
                 raise
-    finally:
-        if app is not None and sess.recorder is not None:
-            sess.recorder.add_metadata(SUMMARY_METADATA, {k: "" if v is None else str(v)
-                                                          for k, v in app.summary().items()})
-        if progress is not None:
-            progress.close()
-        sess.close()
+        finally:
+            if progress is not None:
+                progress.close()
+            # The drives first: nothing the recording does may keep them enabled.
+            sess.rig.close()
+            if app is not None and sess.recorder is not None:
+                try:
+                    sess.recorder.add_metadata(SUMMARY_METADATA, {k: "" if v is None else str(v)
+                                                                  for k, v in app.summary().items()})
+                except Exception:  # a failed recorder is reported by close() below
+                    pass
+            sess.close()
     return ProtocolRun(sess, app, plan, part, session_id, first, None if out is None else str(out),
                        time.perf_counter() - w0)
 

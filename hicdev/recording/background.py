@@ -122,7 +122,8 @@ class BackgroundRecorder:
         ours, theirs = socket.socketpair()
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "hicdev.recording.background", str(theirs.fileno())],
-            pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+            pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+            start_new_session=True)  # a terminal's Ctrl-C is for the controller, which then closes us
         theirs.close()
         self._conn = Connection(ours.detach())
         self._send(("start", os.fspath(path), kwargs))
