@@ -114,6 +114,11 @@ class RigSection(_Strict):
     emulated: bool = Field(False, description="start the emulators in this process on this bus")
     period_us: int = Field(1000, ge=250, le=20000, description="control cycle (SYNC) period")
     heartbeat_ms: int = Field(100, ge=10, le=10000)
+    master_node_id: int = Field(127, ge=1, le=127, description="the controller's own heartbeat node id")
+    master_heartbeat_ms: int = Field(100, ge=10, le=10000, description="how often the controller's heartbeat goes out")
+    master_timeout_ms: int = Field(500, ge=0, le=65535,
+                                   description="drives brake and leave operational after this much controller "
+                                               "silence (0x1016); 0 = not watched")
 
     @field_validator("bus")
     @classmethod
@@ -142,6 +147,10 @@ class RigConfig(_Strict):
         ids = [a.node_id for a in self.axes.values()]
         if len(set(ids)) != len(ids):
             raise ValueError(f"axes share a node id: {ids}")
+        if self.rig.master_node_id in ids or self.rig.master_node_id == self.jr3.node_id:
+            raise ValueError(f"rig.master_node_id {self.rig.master_node_id} is also a device's node id")
+        if self.rig.master_timeout_ms and self.rig.master_timeout_ms < 2 * self.rig.master_heartbeat_ms:
+            raise ValueError("rig.master_timeout_ms must be at least twice rig.master_heartbeat_ms")
         if self.jr3.node_id in ids:
             raise ValueError(
                 f"jr3.node_id {self.jr3.node_id} is also a drive's node id: the JR3 IDs overlap CANopen "

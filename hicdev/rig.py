@@ -73,6 +73,8 @@ class LinearAxesRig:
                             following_error_m=config.axes[name].following_error_m,
                             quick_stop_decel=config.axes[name].quick_stop_decel,
                             position_limits=_backstop(config.limits.workspace[i]),
+                            master_node_id=config.rig.master_node_id,
+                            master_timeout_ms=config.rig.master_timeout_ms,
                             events=self._event)
                 for i, name in enumerate(("x1", "x2"))
             ]

@@ -102,8 +102,21 @@ class Session:
         self.event("rig.enabled", axes=",".join(a.name for a in self.rig.axes))
 
     def make_loop(self, app) -> ControlLoop:
-        on_end = self.recorder.tick if self.recorder is not None else None
-        self.loop = ControlLoop(self.rig.port, self.rig.devices, self.safety, app, self.clock, on_cycle_end=on_end)
+        rig = self.config.rig
+        port = self.rig.port
+        beat_id, beat_every = 0x700 + rig.master_node_id, rig.master_heartbeat_ms * 1e-3
+        next_beat = [None]
+        tick = self.recorder.tick if self.recorder is not None else None
+
+        def on_cycle_end(t: float) -> None:
+            # The controller's heartbeat (NMT operational), on control time; the drives watch it.
+            if next_beat[0] is None or t >= next_beat[0]:
+                port.send(beat_id, b"\x05")
+                next_beat[0] = t + beat_every
+            if tick is not None:
+                tick(t)
+
+        self.loop = ControlLoop(port, self.rig.devices, self.safety, app, self.clock, on_cycle_end=on_cycle_end)
         return self.loop
 
     def admittance_app(self, perturbation=None) -> AdmittanceApp:

@@ -426,7 +426,7 @@ def test_remap_tpdo_by_the_cia301_procedure(bench):
 
 
 def test_heartbeat_and_its_loss_within_three_periods(wire):
-    period = 0.050 if wire.lockstep else 0.100  # a thread may stall: give it room before the loss
+    period = 0.050 if wire.lockstep else 0.300  # this VM stalls up to ~0.2 s: give a thread room
     b = Bench(wire, heartbeat_ms=round(period * 1e3))
     b.up()
     hb = []

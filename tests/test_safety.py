@@ -267,3 +267,23 @@ def test_a_drive_put_in_nmt_stopped_is_still_disabled():
         assert all(s != ENABLED for s in emulated_states(sess))
     finally:
         sess.close()
+
+
+def test_drives_brake_by_themselves_when_the_controller_goes_silent():
+    """The drives consume the controller's heartbeat (0x1016): a hung or killed controller is caught there."""
+    sess = session()
+    try:
+        probe, _ = start(sess)
+        sess.loop.run(0.3)
+        assert emulated_states(sess) == [ENABLED, ENABLED]
+        emcy = []
+        sess.rig.port.subscribe(0x085, lambda m: emcy.append(bytes(m.data)))
+        for _ in range(700):  # SYNCs keep the emulated clock going; no loop, so no heartbeat
+            sess.rig.port.sync()
+            sess.rig.port.poll(0.0)
+        drives = sess.rig.emulator.sim.drives
+        assert all(d.state != ENABLED for d in drives)
+        assert all(d.nmt_state == 0x7F for d in drives)  # pre-operational: set-points no longer apply
+        assert any(e[:2] == bytes((0x30, 0x81)) for e in emcy)  # EMCY 0x8130 heartbeat error
+    finally:
+        sess.close()

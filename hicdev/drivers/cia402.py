@@ -92,6 +92,7 @@ class CiA402Drive:
         (0x6064, 0): "r",
         (0x2300, 0): "w", (0x6060, 0): "w", (0x1006, 0): "w", (0x1017, 0): "w", (0x605A, 0): "w",
         (0x6065, 0): "w", (0x6085, 0): "w", (0x6040, 0): "w", (0x607D, 1): "w", (0x607D, 2): "w",
+        (0x1016, 1): "w",
         (0x1400, 1): "w", (0x1400, 2): "w", (0x1800, 1): "w", (0x1800, 2): "w",
         (0x1401, 1): "w", (0x1801, 1): "w",
         (0x1600, 0): "rw", (0x1600, 1): "rw", (0x1600, 2): "rw",
@@ -109,12 +110,17 @@ class CiA402Drive:
                  events: Callable[[DeviceEvent], None] | None = None, sdo_timeout: float = 0.5,
                  following_error_m: float = 0.01, quick_stop_decel: float = 20.0, quick_stop_option: int = 2,
                  state_timeout: float = 1.0, eds: str | None = None,
-                 position_limits: tuple[float, float] | None = None):
+                 position_limits: tuple[float, float] | None = None,
+                 master_node_id: int = 0, master_timeout_ms: int = 0):
         if not 1 <= node_id <= 127:
             raise ValueError(f"{name}: CANopen node id {node_id} is not in 1..127")
         if position_limits is not None and not position_limits[0] < position_limits[1]:
             raise ValueError(f"{name}: position limits {position_limits} need low < high (m)")
         self.position_limits = position_limits  # m; written to 0x607D, the drive's own backstop
+        if master_node_id and not (1 <= master_node_id <= 127 and 0 < master_timeout_ms <= 0xFFFF):
+            raise ValueError(f"{name}: controller heartbeat node {master_node_id} / {master_timeout_ms} ms out of range")
+        self.master_node_id = master_node_id      # the controller's heartbeat, consumed by the drive (0x1016)
+        self.master_timeout_ms = master_timeout_ms
         if not counts_per_m or not math.isfinite(counts_per_m):
             raise ValueError(f"{name}: counts_per_m must be finite and nonzero, got {counts_per_m!r}")
         if not 100 <= cycle_period_us <= 1_000_000:
@@ -240,6 +246,10 @@ class CiA402Drive:
         self._wait_for(lambda: self._read(0x6061) == MODE_CSP, "0x6061 mode display to show CSP (8)")
         self._write(0x1006, 0, self.cycle_period_us)
         self._write(0x1017, 0, self.heartbeat_ms)
+        # The drive watches the controller's heartbeat: if this process dies or
+        # hangs, the drive brakes and leaves operational by itself.
+        if self.master_node_id and self.master_timeout_ms:
+            self._write(0x1016, 1, (self.master_node_id << 16) | self.master_timeout_ms)
         self._write(0x605A, 0, self.quick_stop_option)
         self._write(0x6065, 0, min(0xFFFFFFFE, round(abs(self.following_error_m * self.counts_per_m))))
         self._write(0x6085, 0, min(0xFFFFFFFF, round(abs(self.quick_stop_decel * self.counts_per_m))))
@@ -518,6 +528,8 @@ class CiA402Drive:
             self.sdo.timeout = min(old, 0.1)
             try:
                 self.disable()
+                if self.master_node_id and self._configured:
+                    self._write(0x1016, 0 + 1, 0)  # a clean exit: stop watching the controller
             finally:
                 self.sdo.timeout = old
         except Exception:

@@ -207,6 +207,7 @@ class CopleyDriveNode(SyncedNode):
         self._powered = False
         self._nmt = NMT_BOOT
         self._now = 0.0
+        self._cons_node, self._cons_time, self._cons_last = 0, 0.0, None  # heartbeat consumer (0x1016)
         self._next_hb = math.inf
         self._xfer: tuple | None = None  # SDO transfer in progress
         self._rx: dict[int, Callable[[bytes], None]] = {}
@@ -240,6 +241,7 @@ class CopleyDriveNode(SyncedNode):
             (0x6065, 0): self._cfg_changed, (0x605A, 0): self._cfg_changed, (0x6085, 0): self._cfg_changed,
             (0x607D, 1): self._cfg_changed, (0x607D, 2): self._cfg_changed,
             (0x1006, 0): self._set_cycle_period, (0x1017, 0): self._set_heartbeat,
+            (0x1016, 1): self._set_consumer,
         }
         for index, sub in self._store:
             if 0x1400 <= index < 0x1600 or 0x1800 <= index < 0x1A00:
@@ -311,7 +313,28 @@ class CopleyDriveNode(SyncedNode):
     def _apply_comm(self) -> None:
         self._period_s = self._value(0x1006) * 1e-6
         self._hb_s = self._value(0x1017) * 1e-3
+        self._set_consumer(self._value(0x1016, 1), rebuild=False)
         self._rebuild_pdos()
+
+    def _set_consumer(self, value, rebuild: bool = True) -> None:
+        """0x1016 sub 1: watch node (bits 16-22)'s heartbeat, timeout in ms (bits 0-15); 0 = off."""
+        self._cons_node = (value >> 16) & 0x7F
+        self._cons_time = (value & 0xFFFF) * 1e-3 if self._cons_node else 0.0
+        self._cons_last = None  # monitoring starts with the first heartbeat seen
+        if rebuild:
+            self._rebuild_rx()
+
+    def _on_consumer_heartbeat(self, data: bytes) -> None:
+        self._cons_last = self._now
+
+    def _consumer_timeout(self) -> None:
+        """The controller went silent (CiA 301 heartbeat event, 0x1029 default): brake, then pre-operational."""
+        self._cons_last = None
+        self._emcy(0x8130)  # life guard / heartbeat error
+        if self._state == OP_ENABLED:
+            self._start_quick_stop()
+        if self._nmt == NMT_OPERATIONAL:
+            self._nmt = NMT_PREOP
 
     def _on_nmt(self, data: bytes) -> None:
         if len(data) < 2 or data[1] not in (0, self.node_id):
@@ -340,6 +363,8 @@ class CopleyDriveNode(SyncedNode):
 
     def _rebuild_rx(self) -> None:
         rx: dict[int, Callable[[bytes], None]] = {0x000: self._on_nmt, 0x600 + self.node_id: self._on_sdo}
+        if getattr(self, "_cons_time", 0.0):
+            rx[0x700 + self._cons_node] = self._on_consumer_heartbeat
         for rp in self._rpdos:
             rx[rp.cob] = (lambda data, rp=rp: self._on_rpdo(rp, data))
         self._rx = rx
@@ -883,6 +908,8 @@ class CopleyDriveNode(SyncedNode):
         self._now = now
         if not self._powered:
             return
+        if self._cons_last is not None and now - self._cons_last > self._cons_time:
+            self._consumer_timeout()
         if now >= self._next_hb:
             self.send(0x700 + self.node_id, bytes((self._nmt,)))
             self._next_hb += self._hb_s

@@ -70,7 +70,7 @@ class FrameRoles:
 
 def frame_roles(config) -> FrameRoles:
     """The roles of every CAN ID of a linear-axes rig file (drive node IDs, the JR3's node ID and map)."""
-    ctl = {NMT_ID, SYNC_ID}
+    ctl = {NMT_ID, SYNC_ID, 0x700 + config.rig.master_node_id}  # the controller's own heartbeat too
     dev: set[int] = set()
     for axis in config.axes.values():
         n = axis.node_id
