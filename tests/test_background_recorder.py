@@ -113,3 +113,26 @@ def test_killed_controller_leaves_a_complete_file(tmp_path):
         rec = read_recording(out)
     assert not rec.truncated
     assert len(rec.channels["/x"]["t"]) > 200
+
+
+def test_a_stalled_recorder_raises_instead_of_freezing_the_loop(tmp_path):
+    """SIGSTOP the child (a disk that hangs): flushes queue up, then RecordingError; never a blocked send."""
+    import time
+
+    rec = BackgroundRecorder(tmp_path / "stall.mcap", flush_interval=0.001)
+    ch = rec.define_channel("/x", {"a": "m", "b": "m", "c": "m", "d": "m"})
+    os.kill(rec._proc.pid, signal.SIGSTOP)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(RecordingError, match="stalled"):
+            for k in range(200000):
+                t = k * 1e-4
+                for _ in range(8):
+                    rec.frame(t, 0x185, b"\x01\x02\x03\x04\x05\x06", True)
+                ch.write(t, (t, t, t, t))
+                rec.tick(t)
+        assert time.monotonic() - t0 < 30
+    finally:
+        os.kill(rec._proc.pid, signal.SIGCONT)
+        rec._proc.kill()
+        rec._proc.wait()

@@ -18,8 +18,10 @@ rig.
 
 from __future__ import annotations
 
+import collections
 import os
 import resource
+import select
 import socket
 import subprocess
 import sys
@@ -28,6 +30,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from hicdev.recording.writer import Recorder, _check_metadata, encode_event
+
+
+MAX_BACKLOG = 40  # batches waiting for the child (40 x 50 ms = 2 s of data) before it is an error
 
 
 class RecordingError(RuntimeError):
@@ -129,6 +134,7 @@ class BackgroundRecorder:
         self._send(("start", os.fspath(path), kwargs))
         self._frames: list[tuple] = []
         self.frame_append = self._frames.append
+        self._backlog: collections.deque = collections.deque()
         self._events: list[tuple[int, bytes]] = []
         self._channels: dict[str, _Channel] = {}
         self._last_flush = float("-inf")
@@ -203,8 +209,25 @@ class BackgroundRecorder:
         frames, self._frames = self._frames, []
         self.frame_append = self._frames.append
         events, self._events = self._events, []
-        self._send(("batch", t, frames, batches, events))
+        self._backlog.append(("batch", t, frames, batches, events))
+        self._drain(block=t is None)
         self._check_child()
+
+    def _drain(self, block: bool) -> None:
+        """Hand queued batches to the child without ever blocking the control loop.
+
+        A child that falls behind (a stalled disk, say) fills the socket; the
+        batches then wait here, and a backlog of ``MAX_BACKLOG`` of them
+        (seconds of data) is an error rather than a frozen control loop.
+        """
+        while self._backlog:
+            if not block and not select.select((), (self._conn.fileno(),), (), 0)[1]:
+                break
+            self._send(self._backlog.popleft())
+        if len(self._backlog) > MAX_BACKLOG:
+            raise RecordingError(f"recording {self.path}: the recorder process has not taken "
+                                 f"{len(self._backlog)} batches ({len(self._backlog) * self.flush_interval:.1f} s of "
+                                 "data); is the disk stalled?")
 
     def close(self) -> None:
         """Flush, let the child finish the file, wait for it. Idempotent; raises RecordingError on failure."""
