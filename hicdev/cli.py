@@ -119,7 +119,7 @@ def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | N
         try:
             sess = run_admittance(cfg, duration, lockstep=lockstep, seed=seed, out=out, command=command,
                                   fifo_priority=fifo, on_session=lambda s: _estop_key_thread(s.safety))
-        except BusError as exc:
+        except (BusError, ConfigError) as exc:
             raise click.ClickException(str(exc)) from None
         except DeviceError as exc:
             raise click.ClickException(f"rig bring-up failed (drives disabled): {exc}") from None
@@ -146,7 +146,7 @@ def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | N
 
     try:
         run_protocol_cli(what, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command)
-    except BusError as exc:
+    except (BusError, ConfigError) as exc:
         raise click.ClickException(str(exc)) from None
     except (DeviceError, RecordingError) as exc:
         raise click.ClickException(f"session ended with the drives disabled: {exc}") from None

@@ -112,6 +112,8 @@ class RigSection(_Strict):
     kind: Literal["linear-axes"] = "linear-axes"
     bus: str
     emulated: bool = Field(False, description="start the emulators in this process on this bus")
+    emulator_peer: bool = Field(False, description="the bus is served by an emulator in another process "
+                                                   "(hicdev emulate), not by real drives: lockstep is allowed")
     period_us: int = Field(1000, ge=250, le=20000, description="control cycle (SYNC) period")
     heartbeat_ms: int = Field(100, ge=10, le=10000)
     master_node_id: int = Field(127, ge=1, le=127, description="the controller's own heartbeat node id")

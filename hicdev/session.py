@@ -16,7 +16,7 @@ from contextlib import contextmanager
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-from hicdev.config import RigConfig
+from hicdev.config import ConfigError, RigConfig
 from hicdev.controllers.admittance import Admittance
 from hicdev.controllers.apps import AdmittanceApp
 from hicdev.controllers.loop import ControlLoop, LockstepClock, RealTimeClock
@@ -39,6 +39,11 @@ class Session:
                  out: str | Path | None = None, participant=None, command: str = "",
                  fifo_priority: int = 0, extra_metadata: dict | None = None, recorder=None,
                  background_recorder: bool = True):
+        if lockstep and not (config.rig.emulated or config.rig.emulator_peer):
+            # Lockstep sends SYNC as fast as answers come: never at real drives.
+            raise ConfigError(f"{config.source or '<rig>'}: rig.emulated: lockstep runs need an emulated rig "
+                              "(emulated = true) or an emulator in another process (emulator_peer = true); "
+                              "this rig file names real hardware")
         if seed is not None:
             config = config.model_copy(update={"emulator": config.emulator.model_copy(update={"seed": seed})})
         self.config = config

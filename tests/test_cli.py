@@ -85,3 +85,11 @@ def test_inspect_of_a_file_that_is_not_mcap(tmp_path):
     f.write_text("hello")
     res = CliRunner().invoke(main, ["inspect", str(f)])
     assert res.exit_code == 1 and "not an MCAP file" in res.output
+
+
+def test_lockstep_is_refused_on_a_real_rig_file(tmp_path):
+    real = tmp_path / "real.toml"
+    real.write_text((RIG.parent / "linear-axes-real.example.toml").read_text().replace("socketcan:can0", "virtual:x"))
+    res = CliRunner().invoke(main, ["run", "admittance", "--rig", str(real), "--lockstep", "--duration", "0.1"])
+    assert res.exit_code == 1
+    assert "lockstep runs need an emulated rig" in res.output

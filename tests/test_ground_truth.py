@@ -134,7 +134,8 @@ def test_static_twin_holds_the_posture_the_trial_is_pushed_from(tmp_path):
 
 def test_a_real_rig_and_rigs_without_truth_have_none():
     real = load_rig(ARM_RIG)
-    real = real.model_copy(update={"rig": real.rig.model_copy(update={"emulated": False, "bus": "virtual:truth-real"})})
+    real = real.model_copy(update={"rig": real.rig.model_copy(update={"emulated": False, "emulator_peer": True,
+                                                                       "bus": "virtual:truth-real"})})
     sess = Session(real, lockstep=True)
     try:
         assert sess.rig.emulator is None
