@@ -19,7 +19,7 @@ demo: $(STAMP)
 	$(VENV)/bin/hicdev inspect demo.mcap
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -rfE
 
 test-vcan: $(STAMP)
 	bash tools/vcan/test-vcan.sh

@@ -330,18 +330,23 @@ def _send(bus: can.BusABC, f: CandumpFrame, k: int) -> None:
         raise ReplayError(f"replay: sending log frame {k} 0x{f.arb_id:03X}#{f.data.hex().upper()} failed: {exc}") from exc
 
 
+def _is_controller_frame(f, roles, expected: list, ignored: Counter) -> bool:
+    """Sort one log frame: a device's answer goes to ``expected``, a foreign one is counted."""
+    role = roles.role(f.arb_id, f.is_extended)
+    if role == "device":
+        expected.append(f)
+    elif role is None:
+        ignored[f.arb_id] += 1
+    return role == "controller"
+
+
 def _run_lockstep(frames, roles, bus, col: _Collector, on_hub: bool, answer_timeout: float, max_timeouts: int):
     sent, expected, ignored = 0, [], Counter()
     after = _expected_after(frames, roles)
     misses = 0
     col.drain()  # boot-up frames of the emulator just powered on
     for k, f in enumerate(frames):
-        role = roles.role(f.arb_id, f.is_extended)
-        if role == "device":
-            expected.append(f)
-            continue
-        if role is None:
-            ignored[f.arb_id] += 1
+        if not _is_controller_frame(f, roles, expected, ignored):
             continue
         col.t_log = f.t
         want = len(col.answers) + after[k]
@@ -377,12 +382,7 @@ def _run_realtime(frames, roles, bus, col: _Collector, speed: float, max_gap: fl
             if 0 < dt:
                 due += min(dt, max_gap) / speed
         prev_t = f.t
-        role = roles.role(f.arb_id, f.is_extended)
-        if role == "device":
-            expected.append(f)
-            continue
-        if role is None:
-            ignored[f.arb_id] += 1
+        if not _is_controller_frame(f, roles, expected, ignored):
             continue
         col.until(start + due)
         col.t_log = f.t

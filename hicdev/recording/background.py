@@ -27,9 +27,9 @@ import subprocess
 import sys
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
-from hicdev.recording.writer import Recorder, _check_metadata, encode_event
+from hicdev.recording.writer import Recorder, SampleBuffer, _check_metadata, encode_event
 
 
 MAX_BACKLOG = 40  # batches waiting for the child (40 x 50 ms = 2 s of data) before it is an error
@@ -39,23 +39,13 @@ class RecordingError(RuntimeError):
     """The recording could not be written; the message says why."""
 
 
-class _Channel:
-    __slots__ = ("topic", "fields", "_ts", "_rows", "write_t", "write_v")
+class _Channel(SampleBuffer):
+    __slots__ = ("topic", "fields")
 
     def __init__(self, topic: str, fields: tuple[str, ...]):
         self.topic = topic
         self.fields = fields
         self._reset()
-
-    def _reset(self) -> None:
-        self._ts: list[float] = []
-        self._rows: list[tuple] = []
-        self.write_t = self._ts.append
-        self.write_v = self._rows.append
-
-    def write(self, t: float, values: Sequence[Any]) -> None:
-        self.write_t(t)
-        self.write_v(tuple(values))
 
 
 def _serve(conn) -> None:

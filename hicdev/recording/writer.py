@@ -277,7 +277,23 @@ def _state_json(v: Any, fmt: str) -> str:
     raise TypeError(f"{type(v).__name__} {v!r} cannot be stored (use str, bool, int, float or None)")
 
 
-class Channel:
+class SampleBuffer:
+    """The hot path of a channel: ``write(t, values)`` is two list appends."""
+
+    __slots__ = ("_ts", "_rows", "_tappend", "_rappend")
+
+    def _reset(self) -> None:
+        self._ts: list[float] = []
+        self._rows: list[tuple] = []
+        self._tappend = self._ts.append
+        self._rappend = self._rows.append
+
+    def write(self, t: float, values: Sequence[Any]) -> None:
+        self._tappend(t)
+        self._rappend(tuple(values))  # a copy, so a caller may reuse its list
+
+
+class Channel(SampleBuffer):
     """A decoded channel: one JSON message per sample, encoded at flush time.
 
     ``write(t, values)`` is the hot path: two list appends. ``values`` follow
@@ -286,8 +302,8 @@ class Channel:
     take str, bool, int, float or None.
     """
 
-    __slots__ = ("topic", "fields", "units", "description", "digits", "channel_id", "_ts", "_rows",
-                 "_tappend", "_rappend", "_seq", "_keys", "_state_idx", "_fmt", "_templates", "_cache")
+    __slots__ = ("topic", "fields", "units", "description", "digits", "channel_id",
+                 "_seq", "_keys", "_state_idx", "_fmt", "_templates", "_cache")
 
     def __init__(self, topic: str, fields: dict[str, str], description: str, channel_id: int, digits: int):
         self.topic = topic
@@ -303,16 +319,6 @@ class Channel:
         self._templates: dict[tuple[str, ...], str] = {}
         self._cache: dict[str, str] = {}
         self._reset()
-
-    def _reset(self) -> None:
-        self._ts: list[float] = []
-        self._rows: list[tuple] = []
-        self._tappend = self._ts.append
-        self._rappend = self._rows.append
-
-    def write(self, t: float, values: Sequence[Any]) -> None:
-        self._tappend(t)
-        self._rappend(tuple(values))  # a copy, so a caller may reuse its list
 
     def _close(self) -> None:
         self._tappend = self._rappend = _Closed(f"write to {self.topic}")
