@@ -13,7 +13,9 @@ and events only, never the engine or the emulators (architecture rule 4).
   force ``/force`` (JR3 sensor frame) mapped to the rig axes with the rig's JR3 axis map
   and signs; the perturbation force ``u_pert`` from ``/admittance``.
 - A trial's samples: dynamic task from 0.2 s before the go cue (hand at rest, admittance
-  on) to the start of the automatic return (held at the goal): rest to rest. Static
+  on) to the cycle the admittance turns off at the goal. Not later: there the cart stops
+  from the goal speed (up to 5 cm/s) within a cycle, a velocity step whose jerk spreads
+  over the whole spectrum and would swamp the unperturbed jerk ESD above ~2 Hz. Static
   task: from the start of the random wait to the end of the trial (>= 1 s of held
   posture before the onset, the perturbation and the hold after).
 - The onset is the ``perturbation.onset`` event's sample; the posture group of a static
@@ -260,10 +262,10 @@ def _continue_with(base: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.
 def _trial(part: _Part, arrays: _PartArrays, evs: list[dict], task: str, n: int):
     path = part.rec.path
     if task == "dynamic":
-        go, ret = _first(evs, "cue.go"), _first(evs, "phase.return")
-        if go is None or ret is None:
-            raise RecordingError(f"{path}: completed trial {n} lacks its cue.go or phase.return event")
-        sl = arrays.window(go["t"] - PRE_GO_S, ret["t"])
+        go, off = _first(evs, "cue.go"), _first(evs, "admittance.off")
+        if go is None or off is None:
+            raise RecordingError(f"{path}: completed trial {n} lacks its cue.go or admittance.off event")
+        sl = arrays.window(go["t"] - PRE_GO_S, off["t"])
     else:
         wait, end = _first(evs, "phase.wait"), _first(evs, "trial.end")
         if wait is None or end is None:
