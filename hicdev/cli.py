@@ -63,31 +63,61 @@ def main() -> None:
 @click.option("--bus", help="bus to serve on, overriding the rig file (e.g. socketcan:vcan0, remote:ws://127.0.0.1:54701/)")
 @click.option("--lockstep", is_flag=True, help="advance the simulation only on SYNC, timers on simulated time")
 @click.option("--duration", type=float, default=None, help="stop after this many wall seconds (default: until Ctrl-C)")
-def emulate(rig_kind: str, rig_file: str, bus: str | None, lockstep: bool, duration: float | None) -> None:
-    """Run an emulated rig as its own process, for any client on that bus."""
+@click.option("--instructions", "instructions", metavar="HOST:PORT", default=None,
+              help="listen here for the protocol's instructions to the emulated participant (the controller's "
+                   "rig file names the same address as [rig] participant_link)")
+@click.option("--seed", type=int, default=None,
+              help="the emulated rig's seed (noise, participant), overriding [emulator] seed; a protocol session "
+                   "over --instructions must run with the same one")
+def emulate(rig_kind: str, rig_file: str, bus: str | None, lockstep: bool, duration: float | None,
+            instructions: str | None, seed: int | None) -> None:
+    """Run an emulated rig as its own process, for any client on that bus.
+
+    With --instructions, a protocol run in another process (`hicdev run PROTOCOL`
+    with a rig file naming that participant_link) tells the emulated participant
+    what to do; in lockstep each instruction takes effect at the same cycle as in
+    a one-process run.
+    """
     import time
 
     from hicdev.rig import EmulatedRig
+    from hicdev.wire.participant_link import LinkError, parse_address
 
     cfg = _load(rig_file, bus)
+    if seed is not None:
+        if seed < 0:
+            raise click.BadParameter(f"a seed must be >= 0, got {seed}", param_hint="--seed")
+        cfg = cfg.model_copy(update={"emulator": cfg.emulator.model_copy(update={"seed": seed})})
+    if instructions is not None:
+        try:
+            parse_address(instructions)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--instructions") from None
     try:
-        emu = EmulatedRig(cfg, lockstep=lockstep)
+        emu = EmulatedRig(cfg, lockstep=lockstep, instructions=instructions)
+    except LinkError as exc:  # the instruction address is taken or not ours
+        raise click.ClickException(str(exc)) from None
     except Exception as exc:  # any failure to open the bus: say which bus and why
         raise click.ClickException(f"cannot serve on {cfg.rig.bus}: {exc}") from None
     ids = ", ".join(f"{n}=node {a.node_id}" for n, a in cfg.axes.items())
+    hears = f", instructions on {instructions}" if instructions else ""
     click.echo(f"emulating {cfg.rig.name} on {cfg.rig.bus}: drives {ids}, JR3 node {cfg.jr3.node_id}"
-               f"{' (lockstep)' if lockstep else ''}; Ctrl-C to stop", err=True)
+               f"{hears}, seed {cfg.emulator.seed}{' (lockstep)' if lockstep else ''}; Ctrl-C to stop", err=True)
     t0 = time.monotonic()
     try:
         while duration is None or time.monotonic() - t0 < duration:
             time.sleep(0.05)
             if emu.host.error is not None:
                 raise click.ClickException(f"emulator failed: {emu.host.error}")
+            if emu.listener is not None and emu.listener.error is not None:
+                raise click.ClickException(f"instruction listener on {instructions} failed: {emu.listener.error}")
     except KeyboardInterrupt:
         pass
     finally:
+        heard = emu.listener.received if emu.listener is not None else None
         emu.close()
-        click.echo(f"served {emu.sim.cycles} SYNC cycles", err=True)
+        click.echo(f"served {emu.sim.cycles} SYNC cycles"
+                   + (f", {heard} instructions" if heard is not None else ""), err=True)
 
 
 @main.command()

@@ -13,6 +13,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from hicdev.wire.bus import BusError, parse_bus
+from hicdev.wire.participant_link import parse_address
 
 
 class ConfigError(ValueError):
@@ -86,8 +87,14 @@ class ArmConfig(_Strict):
     noise_cutoff_hz: float = Field(2.0, gt=0)
     handle_origin: tuple[float, float] = (0.0, 0.45)
     seed_offset: int = 0
-    grip_stiffness: float = Field(4000.0, gt=0, description="N/m, hand to handle")
-    grip_damping: float = Field(40.0, ge=0, description="N s/m, hand to handle")
+    grip: Literal["spring", "rigid"] = Field(
+        "spring", description="hand on the handle: a spring-damper, or rigid (the hand moves with the handle)")
+    grip_stiffness: float = Field(4000.0, gt=0, description="N/m, hand to handle (grip = 'spring')")
+    grip_damping: float = Field(40.0, ge=0, description="N s/m, hand to handle (grip = 'spring')")
+    reach_duration_cv: float = Field(0.0, ge=0, le=0.2, description="trial-to-trial spread of a reach's "
+                                     "duration (coefficient of variation; 0: every reach as instructed)")
+    reach_path_sd: float = Field(0.0, ge=0, le=0.05, description="m, SD of a reach's sideways bow at "
+                                 "mid-movement (0: straight)")
     env_mass: float = Field(5.0, gt=0, description="kg, the handle the arm's internal model expects")
     env_damping: float = Field(20.0, ge=0, description="N s/m, the handle the arm's internal model expects")
     task: dict = Field(default_factory=lambda: {"task": "hold"})
@@ -121,6 +128,16 @@ class RigSection(_Strict):
     master_timeout_ms: int = Field(500, ge=0, le=65535,
                                    description="drives brake and leave operational after this much controller "
                                                "silence (0x1016); 0 = not watched")
+    participant_link: str | None = Field(
+        None, description="HOST:PORT where the emulator in another process (hicdev emulate --instructions) "
+                          "hears the protocol's instructions to its participant; needs emulator_peer = true")
+
+    @field_validator("participant_link")
+    @classmethod
+    def _link_address(cls, v):
+        if v is not None:
+            parse_address(v)  # its ValueError names what is wrong
+        return v
 
     @field_validator("bus")
     @classmethod
@@ -157,6 +174,14 @@ class RigConfig(_Strict):
             raise ValueError(
                 f"jr3.node_id {self.jr3.node_id} is also a drive's node id: the JR3 IDs overlap CANopen "
                 "PDO/SDO/heartbeat IDs of the same node number, give it a number no CANopen node uses")
+        return self
+
+    @model_validator(mode="after")
+    def _link_needs_peer(self):
+        if self.rig.participant_link is not None and not self.rig.emulator_peer:
+            raise ValueError("rig.participant_link: only an emulator in another process (emulator_peer = true) "
+                             "hears instructions over a link; an in-process emulated participant hears them "
+                             "directly and a real participant hears the operator")
         return self
 
     @property

@@ -3,6 +3,9 @@
 This and the CLI are the only places that know both sides of the wire. The
 drivers it builds talk to whatever answers on the bus: the emulators started
 here (``emulated = true``), an emulator in another process, or the real rig.
+With an emulator in another process, ``[rig] participant_link`` names where it
+listens for the protocol's instructions (hicdev/wire/participant_link.py) and
+:attr:`LinearAxesRig.participant` is the link.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from hicdev.drivers.cia402 import CiA402Drive
 from hicdev.drivers.jr3 import Jr3Sensor
 from hicdev.specs.jr3 import id_map_named
 from hicdev.wire.bus import open_bus, parse_bus
+from hicdev.wire.participant_link import InstructionListener, ParticipantLink
 from hicdev.wire.port import CanPort
 
 
@@ -25,18 +29,32 @@ def _backstop(workspace_range) -> tuple[float, float]:
 
 
 class EmulatedRig:
-    """The emulators of a rig file served on a bus: in-process lockstep, or a thread."""
+    """The emulators of a rig file served on a bus: in-process lockstep, or a thread.
+
+    ``instructions`` (HOST:PORT): also listen there for a controller in another
+    process telling the participant what to do (:class:`InstructionListener`);
+    ``self.listener`` is then that listener, else None.
+    """
 
     def __init__(self, config: RigConfig, bus_url: str | None = None, lockstep: bool = False,
-                 participant=None, start_thread: bool = True):
+                 participant=None, start_thread: bool = True, instructions: str | None = None):
         from hicdev.emulators.linear_axes import LinearAxesSim
         from hicdev.emulators.node import LockstepHost, ThreadedHost
 
         url = bus_url or config.rig.bus
         self.ground_truth = None  # set by LinearAxesRig once its drivers exist (validation only)
         self.sim = LinearAxesSim(config, participant)
+        self.listener: InstructionListener | None = None
+        if instructions is not None:  # before the bus: nothing is served if the address is taken
+            p = self.sim.participant
+            self.listener = InstructionListener(instructions, self.sim.inbox, getattr(p, "validate", None),
+                                                seed=config.emulator.seed, participant=type(p).__name__)
         hub = lockstep and parse_bus(url).interface in ("virtual", "hicdev-lockstep")
-        bus = open_bus(url, lockstep=hub)
+        try:
+            bus = open_bus(url, lockstep=hub)
+        except BaseException:
+            self._close_listener()
+            raise
         if hub:
             self.host = LockstepHost(bus, self.sim)
         else:
@@ -45,7 +63,13 @@ class EmulatedRig:
                 self.host.start()
         self.sim.power_on()
 
+    def _close_listener(self) -> None:
+        if self.listener is not None:
+            self.listener.close()
+            self.listener = None
+
     def close(self) -> None:
+        self._close_listener()
         self.host.close()
 
 
@@ -60,12 +84,16 @@ class LinearAxesRig:
         self.events: list[DeviceEvent] = []
         self.event_sinks: list = []
         self.emulator: EmulatedRig | None = None
+        self.link: ParticipantLink | None = None
         spec = parse_bus(config.rig.bus)
         hub = lockstep and self.emulate and spec.interface == "virtual"
         self.port = CanPort(open_bus(spec, lockstep=hub))
         try:
             if self.emulate:
                 self.emulator = EmulatedRig(config, lockstep=lockstep, participant=participant)
+            elif config.rig.participant_link:
+                # Before any device is enabled: no listening emulator, no session.
+                self.link = ParticipantLink.connect(config.rig.participant_link, seed=config.emulator.seed)
             self.axes = [
                 CiA402Drive(self.port, config.axes[name].node_id, name,
                             counts_per_m=config.axes[name].counts_per_m * config.axes[name].sign,
@@ -99,7 +127,10 @@ class LinearAxesRig:
 
     @property
     def participant(self):
-        return self.emulator.sim.participant if self.emulator else None
+        """The emulated participant, the link to one in another process, or None (a real person)."""
+        if self.emulator is not None:
+            return self.emulator.sim.participant
+        return self.link
 
     def _event(self, ev: DeviceEvent) -> None:
         self.events.append(ev)
@@ -139,6 +170,9 @@ class LinearAxesRig:
         if self.emulator is not None:
             self.emulator.close()
             self.emulator = None
+        if self.link is not None:
+            self.link.close()
+            self.link = None
         if self.port is not None:
             self.port.close()
             self.port = None

@@ -20,7 +20,6 @@ from hicdev.analysis.fji import (
     esd_cutoffs,
     fji_unperturbed,
     forward_kinematics,
-    integrate_from_onset,
     inverse_kinematics,
     jacobian,
     jacobian_dot,
@@ -29,7 +28,9 @@ from hicdev.analysis.fji import (
     joint_torques,
     sample_rate,
     segment,
+    sg_lead,
     trial_signals,
+    variational_from_highpass,
     variational_dynamics,
 )
 
@@ -166,22 +167,6 @@ def test_esd_cutoff_ignores_low_frequency_noise_below_the_band_of_the_feedback_p
         esd_cutoffs(JerkESD(f, psi_up + 1.0, psi_up))
 
 
-def test_integration_from_onset_recovers_a_polynomial_deviation():
-    h = 200
-    tau = np.arange(h) / FS
-    jerk = np.zeros((400, 2))
-    jerk[100 : 100 + h, 0] = 6.0  # dx = tau^3
-    jerk[100 : 100 + h, 1] = 24.0 * tau  # dx = tau^4
-    dxdd, dxd, dx = integrate_from_onset(jerk, 100, h, FS)
-    # Trapezoids are exact up to linear integrands, O(dt^2) beyond.
-    assert np.allclose(dxd[:, 0], 3 * tau**2, atol=1e-12)
-    assert np.allclose(dx[:, 0], tau**3, rtol=1e-3, atol=1e-7)
-    assert np.allclose(dxdd[:, 1], 12 * tau**2, rtol=1e-3, atol=1e-6)
-    assert np.allclose(dx[:, 1], tau**4, rtol=1e-3, atol=1e-7)
-    with pytest.raises(ValueError, match="after the onset"):
-        integrate_from_onset(jerk, 300, h, FS)
-
-
 def _min_jerk(t: np.ndarray, t0: float, duration: float, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
     s = np.clip((t - t0) / duration, 0, 1)[:, None]
     return start + (goal - start) * (10 * s**3 - 15 * s**4 + 6 * s**5)
@@ -234,3 +219,65 @@ def test_fji_recovers_the_variational_kinematics_of_a_reach_and_beats_gom_and_er
     var = variational_dynamics(measured[0], fji[0], ARM)
     assert var.dq.shape == (h, 2) and np.allclose(var.dq[0], 0, atol=1e-9)
     assert np.allclose(var.dtau_ext, joint_torques(var.q, var.du_ext, ARM), atol=0.05 * np.abs(var.dtau_ext).max())
+
+
+def test_variational_kinematics_start_half_an_sg_window_before_the_onset():
+    """The centred SG windows part perturbed and unperturbed trials before the onset.
+
+    Zero initial conditions hold half a window earlier: with that lead the isolated
+    deviation matches the filtered truth; anchored at the onset itself it misses the
+    velocity and acceleration the filter already shows there.
+    """
+    interaction = Interaction(M_handle=0.3, M_adm=5.0, D_adm=20.0)
+    t = np.arange(3300) / FS
+    x_star = _min_jerk(t, 0.3, 2.0, np.array([0.0, 0.30]), np.array([0.0, 0.55]))
+    onset = int(np.argmax(x_star[:, 1] >= 0.40))
+    # a force perturbation through an admittance: the acceleration steps at the onset
+    tau = np.clip(t - t[onset], 0.0, None)
+    dev = 2.2 * tau**2 * np.exp(-tau / 0.05)
+    x = x_star + dev[:, None] * np.array([0.6, 0.8])
+    pert = Trial(t, x, True, onset, twin=Trial(t, x_star, False))
+    sig, twin = trial_signals(pert, FS, interaction), trial_signals(pert.twin, FS, interaction)
+    h = 116
+    true = [(getattr(sig, k) - getattr(twin, k))[onset:onset + h] for k in ("xdd", "xd", "x")]
+    lead = sg_lead(FS)
+    assert lead == 23  # a 47-sample window for 7th order, 50 Hz at 1 kHz
+    errors = {}
+    for n in (0, lead):
+        est = variational_from_highpass(sig, onset, h, [2.0, 2.0], FS, n)
+        errors[n] = [metrics.mean_nrmse(tr, e) for tr, e in zip(true, est)]
+    assert all(e < 0.06 for e in errors[lead]), errors
+    assert all(e0 > 10 * e for e0, e in zip(errors[0], errors[lead])), errors
+    full = variational_from_highpass(sig, onset, h, [2.0, 2.0], FS, lead, keep_lead=True)
+    assert full[0].shape == (h + lead, 2) and np.allclose([v[0] for v in full], 0.0)
+    with pytest.raises(ValueError, match="after the onset"):
+        variational_from_highpass(sig, t.size - 50, h, [2.0, 2.0], FS, lead)
+
+
+def test_trial_context_samples_feed_the_filters_only():
+    t = np.arange(600) / FS
+    x = np.stack([np.sin(t), np.cos(t)], axis=1)
+    trial = Trial(t, x, True, 300, context=50)
+    assert trial.core == slice(50, 550)
+    assert trial_signals(trial, FS, Interaction(M_handle=0.3, M_adm=5.0, D_adm=20.0)).core == slice(50, 550)
+    with pytest.raises(ValueError, match="outside the trial's samples"):
+        Trial(t, x, True, 20, context=50)
+    with pytest.raises(ValueError, match="context"):
+        Trial(t, x, False, context=300)
+
+
+def test_sensor_force_is_read_later_by_its_lag_and_anchors_the_unperturbed_force():
+    t = np.arange(200) / FS
+    u = np.stack([t, 2 * t], axis=1)  # a ramp: read 2 ms later it is 2 ms ahead
+    inter = Interaction(M_handle=0.3, M_adm=5.0, D_adm=20.0, source="sensor", force_lag_s=0.002)
+    np.testing.assert_allclose(inter.aligned_force(t, u)[:-2], u[2:], atol=1e-12)
+    xd = np.stack([np.linspace(0, 0.1, 50), np.zeros(50)], axis=1)
+    xdd = np.full((50, 2), 0.4)
+    star = inter.unperturbed_force(xd, xdd, np.full((50, 2), 3.0))
+    # the sensor's value at the start (u_ext = -u_int - M_h x''), then the admittance's increments
+    np.testing.assert_allclose(star[0], [-3.0 - 0.3 * 0.4] * 2)
+    np.testing.assert_allclose(star[:, 0] - star[0, 0], -20.0 * xd[:, 0])
+    with pytest.raises(ValueError, match="needs M_adm and D_adm"):
+        Interaction(M_handle=0.3, source="sensor")
+    with pytest.raises(ValueError, match="force_lag_s"):
+        Interaction(M_handle=0.3, source="measured", force_lag_s=-1e-3)

@@ -94,10 +94,14 @@ def test_reader_turns_a_dynamic_recording_into_trials(sessions):
     assert s.handle_origin == (0.0, 0.45)
     assert s.admittance == {"mass": [5.0, 5.0], "damping": [20.0, 20.0], "handle_mass": [0.3, 0.3]}
     assert len(s.perturbed) == 2 and s.has_twins
+    # the JR3's 125 Hz filter (its time constant) and the emulator's cycle-mean force
+    assert s.force_lag_s == pytest.approx(1 / (2 * np.pi * 125.0) + 0.5e-3)
     for trial in s.trials:
         # arm coordinates, rest to rest: from the start [0, 0.30] to the goal [0, 0.55]
-        np.testing.assert_allclose(trial.x[0], [0.0, 0.30], atol=0.01)
-        np.testing.assert_allclose(trial.x[-1], [0.0, 0.55], atol=0.012)
+        core = trial.x[trial.core]
+        np.testing.assert_allclose(core[0], [0.0, 0.30], atol=0.01)
+        np.testing.assert_allclose(core[-1], [0.0, 0.55], atol=0.012)
+        assert trial.context == 50  # samples on either side, for the SG windows only
         assert np.all(np.diff(trial.t) == pytest.approx(1e-3))
     for trial in s.perturbed:
         # the onset is the first sample at x2 >= 0.40 m; u_pert is zero before it and 40 N at its peak

@@ -189,3 +189,74 @@ def test_from_rig_config_and_rig_coordinates():
     for i in range(1500):
         f = p.step(i * DT, DT, (0.02, -0.05), (0.0, 0.0))
     assert f[0] < -1.0 and f[1] > 1.0
+
+
+def test_rigid_grip_force_satisfies_the_arms_joint_space_dynamics():
+    """Hand fixed to the handle: the hand's force on the handle is F_act - Lambda x''.
+
+    Checked against the joint-space model (eqs. 2.1, 4.1, 4.2): with q'' = J^-1 (x'' - J' q')
+    the muscle torques must equal M q'' + C q' + J^T f (inverse_dynamics with the hand force).
+    """
+    from hicdev.models.arm import inverse_dynamics, jacobian_dot_qdot, jacobian_np
+    from hicdev.models.participant import GripParams
+
+    arm = ArmParticipant(grip=GripParams(rigid=True), seed=3)
+    arm.reset(0.0, (0.02, -0.05))
+    handle_vel, handle_acc, tau = (0.3, -0.2), (1.5, -4.0), (2.0, -1.2)
+    arm.follow((0.02, -0.05), handle_vel, (0.0, 0.0))
+    active = arm._endpoint_dynamics(*tau)
+    l11, l12, l22 = arm.endpoint_inertia
+    force = np.array(active) - np.array([[l11, l12], [l12, l22]]) @ handle_acc
+    q1, q2, dq1, dq2 = arm._q
+    jac = jacobian_np(arm.arm, q1, q2)
+    np.testing.assert_allclose(jac @ [dq1, dq2], handle_vel, atol=1e-12)
+    ddq = np.linalg.solve(jac, np.array(handle_acc) - jacobian_dot_qdot(arm.arm, q1, q2, dq1, dq2))
+    tau_back = inverse_dynamics(arm.arm, np.array([[q1, q2]]), np.array([[dq1, dq2]]), ddq[None, :], force[None, :])
+    np.testing.assert_allclose(tau_back[0], tau, atol=1e-9)
+
+
+def test_rigid_grip_moves_the_hand_with_the_handle():
+    from hicdev.models.participant import GripParams
+
+    arm = ArmParticipant(grip=GripParams(rigid=True), seed=3, initial_task={"task": "reach", "start": [0.0, 0.30],
+                                                                          "goal": [0.0, 0.55], "duration": 2.0})
+    out = simulate(arm, 2.5, start=(0.0, 0.30))
+    from hicdev.models.arm import forward_kinematics
+
+    hand = np.array([forward_kinematics(arm.arm, *q) for q in out["q"]])
+    np.testing.assert_allclose(hand[:-1], out["cart"][1:], atol=1e-9)  # after step i = before step i+1
+    assert np.hypot(*(out["cart"][-1] - [0.0, 0.55])) < 0.01
+
+
+def test_curved_reach_bows_sideways_and_stays_consistent():
+    plan = T.curved_reach_plan((0.0, 0.30), (0.0, 0.55), 2.0, 0.01)
+    straight = T.reach_plan((0.0, 0.30), (0.0, 0.55), 2.0)
+    side = plan.x[:, 0] - straight.x[:, 0]       # a sagittal reach bows along x1
+    assert side[len(side) // 2] == pytest.approx(-0.01, abs=1e-9)   # left of +x2 is -x1
+    np.testing.assert_allclose(plan.x[:, 1], straight.x[:, 1])
+    for k in (0, -1):  # at rest, no acceleration, at both ends
+        np.testing.assert_allclose([side[k], plan.v[k, 0], plan.a[k, 0]], 0.0, atol=1e-12)
+    # v and a are the derivatives of x
+    np.testing.assert_allclose(np.gradient(plan.x[:, 0], 1e-3)[5:-5], plan.v[5:-5, 0], atol=1e-6)
+    np.testing.assert_allclose(np.gradient(plan.v[:, 0], 1e-3)[5:-5], plan.a[5:-5, 0], atol=1e-5)
+
+
+def test_reach_variability_draws_each_reach_from_the_seed():
+    reach = {"task": "reach", "start": [0.0, 0.30], "goal": [0.0, 0.55], "duration": 2.0}
+
+    def plans(seed, cv, sd):
+        arm = ArmParticipant(seed=seed, reach_duration_cv=cv, reach_path_sd=sd)
+        arm.reset(0.0, (0.0, -0.15))
+        out = []
+        for _ in range(3):
+            arm.instruct(reach)
+            out.append(arm._plan)
+        return [(p.n, float(np.max(np.abs(p.x1)))) for p in out]
+
+    assert len(set(plans(1, 0.0, 0.0))) == 1            # off: every reach as instructed
+    varied = plans(1, 0.08, 0.01)
+    assert len(set(varied)) == 3                         # on: each reach its own
+    assert varied == plans(1, 0.08, 0.01)                # the same seed, the same reaches
+    assert varied != plans(2, 0.08, 0.01)
+    with pytest.raises(ValueError, match="reach_duration_cv"):
+        ArmParticipant(reach_duration_cv=0.5)

@@ -69,9 +69,18 @@ angles_deg = [30]
 """
 
 
-def record(tmp_path: Path, text: str, name: str, seed: int = 2):
+def arm_rig(grip: str | None = None):
+    """The chapter-4 rig file (rigid grip), or with the hand on a spring grip."""
+    cfg = load_rig(ARM_RIG)
+    if grip is None:
+        return cfg
+    p = cfg.emulator.participant.model_copy(update={"grip": grip})
+    return cfg.model_copy(update={"emulator": cfg.emulator.model_copy(update={"participant": p})})
+
+
+def record(tmp_path: Path, text: str, name: str, seed: int = 2, grip: str | None = None):
     out = tmp_path / f"{name}.mcap"
-    run = run_protocol(parse_protocol(text, f"{name}.toml"), load_rig(ARM_RIG), lockstep=True, seed=seed, out=out)
+    run = run_protocol(parse_protocol(text, f"{name}.toml"), arm_rig(grip), lockstep=True, seed=seed, out=out)
     assert run.completed
     return read_recording(out)
 
@@ -93,8 +102,10 @@ def onset_time(rec) -> float:
     return next(e["t"] for e in rec.events if e["kind"] == "perturbation.onset")
 
 
-def test_twin_repeats_the_loop_exactly_when_the_perturbation_is_negligible(tmp_path):
-    rec = record(tmp_path, DYNAMIC.replace("AMPLITUDE", "1e-6"), "tiny")
+@pytest.mark.parametrize("grip", ["rigid", "spring"])
+def test_twin_repeats_the_loop_exactly_when_the_perturbation_is_negligible(tmp_path, grip):
+    assert load_rig(ARM_RIG).emulator.participant.grip == "rigid"
+    rec = record(tmp_path, DYNAMIC.replace("AMPLITUDE", "1e-6"), "tiny", grip=grip)
     twin, recorded, tw, force, i0, n = twin_against_recording(rec)
     assert n > 400  # T_pert + 0.3 s after the onset, within the trial
     assert tw["t"][0] == pytest.approx(onset_time(rec))

@@ -39,7 +39,9 @@ Feedback jerk isolation
 3. the 10th-order Butterworth high-pass, forward and backward, of the perturbed jerk
    gives the variational jerk; integrating it from the onset with zero initial
    conditions (the trials are identical up to the onset) gives the variational
-   acceleration, velocity and position; unperturbed = perturbed - variational;
+   acceleration, velocity and position (:func:`variational_from_highpass`: the
+   integrals as the high-passed SG derivatives, from half an SG window before the
+   onset); unperturbed = perturbed - variational;
 4. unperturbed external force: eq. (4.12) with the unperturbed kinematics and
    u_pert = 0 (closed loop), or the sensor force held at its onset value (open loop);
 5. joint space: inverse kinematics (2.24)-(2.25) with the participant's arm lengths,
@@ -49,15 +51,15 @@ Feedback jerk isolation
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from scipy import fft as sfft
 
-from .filters import SG_CUTOFF_HZ, SG_ORDER, highpass_zero_phase, savgol_kinematics
+from .filters import SG_CUTOFF_HZ, SG_ORDER, highpass_zero_phase, savgol_kinematics, savgol_window
 
-ForceSource = Literal["admittance", "measured"]
+ForceSource = Literal["admittance", "measured", "sensor"]
 
 
 # ----------------------------------------------------------------------------- arm kinematics
@@ -183,7 +185,18 @@ class Interaction:
     """How the rig's force on the hand, u_ext, follows from the recording.
 
     ``source="admittance"``: eq. (4.12) with eq. (3.40) (needs ``M_adm``, ``D_adm``);
-    ``source="measured"``: u_ext = -u_int - M_handle x'' from the force sensor.
+    ``source="measured"``: u_ext = -u_int - M_handle x'' from the force sensor, the
+    unperturbed force held at its onset value (open loop, static task);
+    ``source="sensor"``: u_ext from the sensor as "measured", the unperturbed force its
+    onset value plus the increments of the rendered admittance M_adm x*'' + D_adm x*'
+    (closed loop, dynamic task; needs ``M_adm``, ``D_adm``). This is what
+    :func:`hicdev.analysis.report.analyze_sessions` uses for the dynamic task: a real loop
+    renders the admittance a few ms behind the force (sensor filter, one cycle, the
+    drives), and eq. (4.12) on the measured kinematics turns that lag of a 40 N
+    perturbation rising at ~3.6 N/ms into errors of several newtons; the increments of
+    the slow unperturbed force over 115 ms hardly feel it.
+    ``force_lag_s``: how long the sensor's samples lag the positions (its filter's time
+    constant, for instance); the force is read that much later, interpolated.
     Matrices may be given as scalars, diagonals or 2x2 (kg, N s/m).
     """
 
@@ -191,14 +204,17 @@ class Interaction:
     M_adm: np.ndarray | float | None = None
     D_adm: np.ndarray | float | None = None
     source: ForceSource = "admittance"
+    force_lag_s: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.source not in ("admittance", "measured"):
-            raise ValueError(f"Interaction.source must be 'admittance' or 'measured', got {self.source!r}")
+        if self.source not in ("admittance", "measured", "sensor"):
+            raise ValueError(f"Interaction.source must be 'admittance', 'measured' or 'sensor', got {self.source!r}")
+        if not (0.0 <= self.force_lag_s < 0.1):
+            raise ValueError(f"Interaction.force_lag_s must be in [0, 0.1) s, got {self.force_lag_s!r}")
         object.__setattr__(self, "M_handle", as_matrix(self.M_handle, "M_handle"))
-        if self.source == "admittance":
+        if self.source in ("admittance", "sensor"):
             if self.M_adm is None or self.D_adm is None:
-                raise ValueError("Interaction: source 'admittance' (eq. 4.12) needs M_adm and D_adm")
+                raise ValueError(f"Interaction: source {self.source!r} needs M_adm and D_adm")
         for name in ("M_adm", "D_adm"):
             value = getattr(self, name)
             if value is not None:
@@ -214,7 +230,8 @@ class Interaction:
             pert = np.zeros_like(xd) if u_pert is None else u_pert
             return pert - u_adm - handle  # eq. (4.12)
         if u_int is None:
-            raise ValueError("Interaction: source 'measured' needs the measured interaction force u_int of every trial")
+            raise ValueError(f"Interaction: source {self.source!r} needs the measured interaction force u_int "
+                             "of every trial")
         return -u_int - handle
 
     def unperturbed_force(self, xd_star: np.ndarray, xdd_star: np.ndarray, u_int_segment: np.ndarray | None) -> np.ndarray:
@@ -222,9 +239,20 @@ class Interaction:
         if self.source == "admittance":
             return self.external_force(xd_star, xdd_star, None, None)
         if u_int_segment is None:
-            raise ValueError("Interaction: source 'measured' needs the measured interaction force u_int")
-        # Open loop there is no model of the hand's force: it is held at its onset value.
-        return -u_int_segment[:1] - xdd_star @ self.M_handle.T
+            raise ValueError(f"Interaction: source {self.source!r} needs the measured interaction force u_int")
+        if self.source == "measured":
+            # Open loop there is no model of the hand's force: it is held at its onset value.
+            return -u_int_segment[:1] - xdd_star @ self.M_handle.T
+        at_onset = -u_int_segment[:1] - xdd_star[:1] @ self.M_handle.T
+        rendered = xdd_star @ self.M_adm.T + xd_star @ self.D_adm.T
+        return at_onset - (rendered - rendered[:1])
+
+    def aligned_force(self, t: np.ndarray, u_int: np.ndarray) -> np.ndarray:
+        """The sensor force moved ``force_lag_s`` earlier, onto the positions' time base."""
+        if self.force_lag_s == 0.0:
+            return u_int
+        ts = t + self.force_lag_s
+        return np.column_stack([np.interp(ts, t, u_int[:, i]) for i in range(u_int.shape[1])])
 
 
 # ----------------------------------------------------------------------------- trials
@@ -254,26 +282,35 @@ class Trial:
     twin: Trial | None = None
     group: int = 0
     name: str = "trial"
+    context: int = 0
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t, dtype=float)
         if t.ndim != 1 or t.size < 2:
             raise ValueError(f"{self.name}: t must be a 1-D array of at least 2 samples, got shape {t.shape}")
         n = t.size
+        if not (isinstance(self.context, int) and 0 <= 2 * self.context < n - 1):
+            raise ValueError(f"{self.name}: context {self.context!r} must be an int >= 0 leaving samples between")
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "x", _as_samples(self.x, n, "x", self.name))
         object.__setattr__(self, "u_pert", _as_samples(self.u_pert, n, "u_pert", self.name))
         object.__setattr__(self, "u_int", _as_samples(self.u_int, n, "u_int", self.name))
         if self.perturbed and self.onset is None:
             raise ValueError(f"{self.name}: a perturbed trial needs the onset sample index")
-        if self.onset is not None and not 0 <= int(self.onset) < n:
-            raise ValueError(f"{self.name}: onset {self.onset} lies outside the {n} samples")
+        if self.onset is not None and not self.context <= int(self.onset) < n - self.context:
+            raise ValueError(f"{self.name}: onset {self.onset} lies outside the trial's samples "
+                             f"[{self.context}, {n - self.context})")
         if self.twin is not None and self.twin.x.shape != self.x.shape:
             raise ValueError(f"{self.name}: the unperturbed twin has {self.twin.x.shape[0]} samples, the trial {n}")
 
     @property
     def n(self) -> int:
         return self.t.size
+
+    @property
+    def core(self) -> slice:
+        """The trial proper: without the ``context`` samples at either end."""
+        return slice(self.context, self.t.size - self.context)
 
 
 def sample_rate(trials: Sequence[Trial]) -> float:
@@ -303,6 +340,7 @@ class TrialSignals:
     jerk: np.ndarray
     u_ext: np.ndarray
     u_int: np.ndarray | None
+    core: slice = field(default_factory=lambda: slice(None))  # Trial.core; outside it SG context only
 
 
 def trial_signals(
@@ -318,12 +356,13 @@ def trial_signals(
     x, xd, xdd, jerk = savgol_kinematics(trial.x, fs, sg_cutoff_hz, sg_order)
     # Forces pass the same filter as the kinematics so that eq. (4.12) combines
     # signals of one bandwidth.
+    raw_int = None if trial.u_int is None else interaction.aligned_force(trial.t, trial.u_int)
     u_int, u_pert = (
         None if f is None else savgol_kinematics(f, fs, sg_cutoff_hz, sg_order, n_derivatives=0)[0]
-        for f in (trial.u_int, trial.u_pert)
+        for f in (raw_int, trial.u_pert)
     )
     u_ext = interaction.external_force(xd, xdd, u_pert, u_int)
-    return TrialSignals(x, xd, xdd, jerk, u_ext, u_int)
+    return TrialSignals(x, xd, xdd, jerk, u_ext, u_int, trial.core)
 
 
 # ----------------------------------------------------------------------------- ESD and cut-offs
@@ -402,23 +441,9 @@ def esd_cutoffs(esd: JerkESD, f_min_hz: float = 0.2, f_max_hz: float = 100.0) ->
 # ----------------------------------------------------------------------------- isolation
 
 
-def integrate_from_onset(
-    djerk: np.ndarray, onset: int, n_samples: int, fs: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Variational (acceleration, velocity, position) over ``n_samples`` from the onset.
-
-    Trapezoidal integration with all three zero at the onset: before it the perturbed
-    and unperturbed movements coincide.
-    """
-    seg = np.asarray(djerk, dtype=float)[onset : onset + n_samples]
-    if seg.shape[0] < n_samples:
-        raise ValueError(f"integrate_from_onset: only {seg.shape[0]} of {n_samples} samples after the onset")
-    dt = 1.0 / fs
-    out = []
-    for _ in range(3):
-        seg = np.concatenate([np.zeros((1, seg.shape[1])), np.cumsum(0.5 * dt * (seg[1:] + seg[:-1]), axis=0)])
-        out.append(seg)
-    return out[0], out[1], out[2]
+def sg_lead(fs: float, sg_cutoff_hz: float = SG_CUTOFF_HZ, sg_order: int = SG_ORDER) -> int:
+    """Half the Savitzky-Golay window: how far before the onset filtered trials part."""
+    return savgol_window(float(fs), float(sg_cutoff_hz), int(sg_order)) // 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -452,15 +477,63 @@ def fji_unperturbed(
     cutoff_hz: Sequence[float],
     fs: float,
     interaction: Interaction,
+    lead: int = 0,
 ) -> CartesianSegment:
-    """Estimated unperturbed kinematics and force of a perturbed trial (Fig. 4.1)."""
-    djerk = highpass_zero_phase(signals.jerk, cutoff_hz, fs)
-    dxdd, dxd, dx = integrate_from_onset(djerk, onset, n_samples, fs)
-    meas = segment(signals, onset, n_samples)
+    """Estimated unperturbed kinematics and force of a perturbed trial (Fig. 4.1).
+
+    The variational jerk is the high-passed jerk; its integrals from zero initial
+    conditions are taken as the high-passed Savitzky-Golay acceleration and velocity
+    (the filter commutes with differentiation), less their values at the start,
+    and the position as the integral of that velocity (:func:`variational_from_highpass`).
+
+    ``lead``: the integration starts this many samples before the onset. The
+    Savitzky-Golay kinematics are centred windows, so the filtered perturbed and
+    unperturbed trials part half a window before the onset, not at it; zero initial
+    conditions hold there (:func:`sg_lead`).
+    """
+    lead = min(lead, onset - signals.core.indices(signals.x.shape[0])[0])
+    dxdd, dxd, dx = variational_from_highpass(signals, onset, n_samples, cutoff_hz, fs, lead, keep_lead=True)
+    # from t0 = onset - lead, where the filtered trials still coincide: the unperturbed
+    # force is anchored to the measured one there, not at the onset
+    meas = segment(signals, onset - lead, n_samples + lead)
     xd_star, xdd_star = meas.xd - dxd, meas.xdd - dxdd
-    u_int_seg = None if signals.u_int is None else signals.u_int[onset : onset + n_samples]
+    u_int_seg = None if signals.u_int is None else signals.u_int[onset - lead : onset + n_samples]
     u_star = interaction.unperturbed_force(xd_star, xdd_star, u_int_seg)
-    return CartesianSegment(meas.x - dx, xd_star, xdd_star, u_star)
+    return CartesianSegment((meas.x - dx)[lead:], xd_star[lead:], xdd_star[lead:], u_star[lead:])
+
+
+def variational_from_highpass(
+    signals: TrialSignals, onset: int, n_samples: int, cutoff_hz: Sequence[float], fs: float, lead: int = 0,
+    keep_lead: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Variational (acceleration, velocity, position) over ``n_samples`` from the onset
+    (``keep_lead``: from ``lead`` samples before it).
+
+    In continuous time the integral of the high-passed jerk from t0 is HP(x'')(t) -
+    HP(x'')(t0), and so on one order down. The Savitzky-Golay derivatives are not exact
+    integrals of one another: the trapezoidal integral of the SG jerk misses the SG
+    acceleration by ~0.07 m/s^2 during a 40 N perturbation (0.35 N through a 5 kg
+    admittance, as much as the stiffness force within 115 ms). So the filter runs on the
+    SG acceleration and velocity themselves, anchored to zero at t0 = onset - lead; the
+    position integrates that velocity. Without the lead the variational velocity and
+    acceleration the centred SG windows already show at the onset are lost (7 % of dx on
+    the emulated chapter-4 sessions).
+    """
+    first, stop, _ = signals.core.indices(signals.x.shape[0])
+    lead = min(lead, onset - first)
+    t0, end = onset - lead, onset + n_samples
+    if end > stop:
+        raise ValueError(f"only {stop - onset} samples after the onset, {n_samples} needed")
+    # on the trial proper: the Savitzky-Golay edges outside it would ring through the filter
+    ha = highpass_zero_phase(signals.xdd[first:stop], cutoff_hz, fs)[t0 - first:end - first]
+    hv = highpass_zero_phase(signals.xd[first:stop], cutoff_hz, fs)[t0 - first:end - first]
+    tau = (np.arange(end - t0) / fs)[:, None]
+    dxdd = ha - ha[:1]
+    dxd = hv - hv[:1] - tau * ha[:1]
+    dx = np.concatenate([np.zeros((1, 2)), np.cumsum(0.5 / fs * (dxd[1:] + dxd[:-1]), axis=0)])
+    if keep_lead:
+        return dxdd, dxd, dx
+    return dxdd[lead:], dxd[lead:], dx[lead:]
 
 
 @dataclass(frozen=True, eq=False)

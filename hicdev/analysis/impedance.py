@@ -59,6 +59,7 @@ from .fji import (
     jerk_esd,
     sample_rate,
     segment,
+    sg_lead,
     trial_signals,
     variational_dynamics,
 )
@@ -371,6 +372,7 @@ class _Context:
     interaction: Interaction
     arm: ArmGeometry
     cutoff_hz: np.ndarray | None
+    lead: int = 0  # FJI integrates from this many samples before the onset (fji.sg_lead)
 
 
 def _check_methods(methods: Sequence[str]) -> tuple[str, ...]:
@@ -402,7 +404,7 @@ def _variationals(
         if ctx.cutoff_hz is None:
             raise ValueError("FJI needs high-pass cut-offs: give cutoff_hz or trials to compute them from")
         stars = [
-            fji_unperturbed(s, t.onset, ctx.n_samples, ctx.cutoff_hz, ctx.fs, ctx.interaction)
+            fji_unperturbed(s, t.onset, ctx.n_samples, ctx.cutoff_hz, ctx.fs, ctx.interaction, ctx.lead)
             for t, s in zip(perturbed, signals)
         ]
     elif method == "GOM":
@@ -469,6 +471,7 @@ def analyze_static(
     M_adm: float | np.ndarray | None = None,
     D_adm: float | np.ndarray | None = None,
     force_source: str = "measured",
+    force_lag_s: float = 0.0,
     T_est: float = 0.400,
     methods: Sequence[str] = METHODS,
     cutoff_hz: Sequence[float] | None = None,
@@ -489,7 +492,7 @@ def analyze_static(
     D, K per ``Trial.group`` (posture) with a shared pi; the thesis fits one for all.
     """
     methods = _check_methods(methods)
-    interaction = Interaction(M_handle, M_adm, D_adm, force_source)
+    interaction = Interaction(M_handle, M_adm, D_adm, force_source, force_lag_s)
     fs, signals, p_idx, arm, h = _sessions_common(trials, arm_lengths, interaction, T_est, sg_cutoff_hz, sg_order)
     perturbed = [trials[i] for i in p_idx]
     p_signals = [signals[i] for i in p_idx]
@@ -499,7 +502,7 @@ def analyze_static(
         cutoffs = esd_cutoffs(esd, f_min_hz)
     else:
         cutoffs = None if cutoff_hz is None else _cutoff_pair(cutoff_hz)
-    ctx = _Context(fs, h, interaction, arm, cutoffs)
+    ctx = _Context(fs, h, interaction, arm, cutoffs, sg_lead(fs, sg_cutoff_hz, sg_order))
     truth = _truth_variationals(perturbed, p_signals, ctx, sg_cutoff_hz, sg_order)
     results = {}
     for method in methods:
@@ -521,7 +524,7 @@ def analyze_static(
 
 
 def _static_esd(perturbed: Sequence[Trial], signals: Sequence[TrialSignals], fs: float) -> JerkESD:
-    span = min(min(t.onset, t.n - t.onset) for t in perturbed)
+    span = min(min(t.onset - t.context, t.n - t.context - t.onset) for t in perturbed)
     if span < int(0.5 * fs):
         raise ValueError(
             f"analyze_static: only {span / fs:.3f} s of data on one side of an onset; FJI needs cutoff_hz "
@@ -548,8 +551,8 @@ def session_cutoffs(
 def _session_cutoffs(
     trials: Sequence[Trial], signals: Sequence[TrialSignals], fs: float, f_min_hz: float
 ) -> tuple[np.ndarray, JerkESD]:
-    up = [s.jerk for t, s in zip(trials, signals) if not t.perturbed]
-    p = [s.jerk for t, s in zip(trials, signals) if t.perturbed]
+    up = [s.jerk[t.core] for t, s in zip(trials, signals) if not t.perturbed]
+    p = [s.jerk[t.core] for t, s in zip(trials, signals) if t.perturbed]
     esd = jerk_esd(up, p, fs)
     return esd_cutoffs(esd, f_min_hz), esd
 
@@ -562,6 +565,8 @@ def analyze_dynamic(
     D_adm: float | np.ndarray,
     M_handle: float | np.ndarray,
     *,
+    force_source: str = "admittance",
+    force_lag_s: float = 0.0,
     T_est: float = 0.115,
     window: int = 20,
     methods: Sequence[str] = METHODS,
@@ -579,10 +584,12 @@ def analyze_dynamic(
     ``pi`` is the static estimate, one vector or one per method (e.g.
     ``static.pi_by_method()``). ``true_D``/``true_K``: 2x2 or one 2x2 per perturbed trial
     (each the average over its [0, T_est]); a window's truth is the mean of its trials and
-    the NAE of element ij is normalised by its largest magnitude among them.
+    the NAEs are normalised by the largest magnitude of any element among them (metrics.window_nae).
+    ``force_source``/``force_lag_s``: how u_ext is obtained (:class:`~hicdev.analysis.fji.Interaction`):
+    eq. (4.12) by default, ``"sensor"`` from the force sensor with the admittance's increments.
     """
     methods = _check_methods(methods)
-    interaction = Interaction(M_handle, M_adm, D_adm, "admittance")
+    interaction = Interaction(M_handle, M_adm, D_adm, force_source, force_lag_s)
     fs, signals, p_idx, arm, h = _sessions_common(trials, arm_lengths, interaction, T_est, sg_cutoff_hz, sg_order)
     n_p = len(p_idx)
     if not 1 <= window <= n_p:
@@ -594,7 +601,7 @@ def analyze_dynamic(
         cutoffs = _cutoff_pair(cutoff_hz)
     perturbed = [trials[i] for i in p_idx]
     p_signals = [signals[i] for i in p_idx]
-    ctx = _Context(fs, h, interaction, arm, cutoffs)
+    ctx = _Context(fs, h, interaction, arm, cutoffs, sg_lead(fs, sg_cutoff_hz, sg_order))
     truth = _truth_variationals(perturbed, p_signals, ctx, sg_cutoff_hz, sg_order)
     truth_ne = None if truth is None else [NormalEquations.from_variational(v) for v in truth]
     d_true = _truth_matrices(true_D, n_p, "true_D")
@@ -634,8 +641,7 @@ def _dynamic_method_result(
             if real is None:
                 continue
             per_window = np.array([
-                100.0 * metrics.nae(real[w : w + window].mean(axis=0), est[w],
-                                    np.abs(real[w : w + window]).max(axis=0))
+                100.0 * metrics.window_nae(real[w : w + window], est[w])
                 for w in range(len(fits))
             ])
             nae[key] = (per_window.mean(axis=0), per_window.std(axis=0))

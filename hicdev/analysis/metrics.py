@@ -42,6 +42,19 @@ def nae(real: np.ndarray, estimate: np.ndarray, normalizer: np.ndarray | None = 
     return np.abs(real - estimate) / scale
 
 
+def window_nae(real: np.ndarray, estimate: np.ndarray) -> np.ndarray:
+    """NAE of a 2x2 impedance estimate against the true matrices of a window of trials (n, 2, 2).
+
+    Section 4.5.4: the errors are normalised by "the maximum real values of the elements"
+    of D_q and K_q (each averaged over [0, T_est]). Read here as the largest magnitude of
+    any element of the true matrices of the window, one normaliser per matrix. Table 4.3
+    supports that reading: its off-diagonal NAEs are smaller than the diagonal ones
+    although the off-diagonal elements are about half as large.
+    """
+    real = np.asarray(real, dtype=float)
+    return nae(real.mean(axis=0), estimate, np.full(real.shape[1:], np.abs(real).max()))
+
+
 def rss(real: np.ndarray, estimate: np.ndarray) -> float:
     """Residual sum of squares (eq. 4.31) of (h, n) arrays, averaged over the n dimensions."""
     real, estimate = _pair(real, estimate, "rss")

@@ -13,9 +13,11 @@ and events only, never the engine or the emulators (architecture rule 4).
   force ``/force`` (JR3 sensor frame) mapped to the rig axes with the rig's JR3 axis map
   and signs; the perturbation force ``u_pert`` from ``/admittance``.
 - A trial's samples: dynamic task from 0.2 s before the go cue (hand at rest, admittance
-  on) to the cycle the admittance turns off at the goal. Not later: there the cart stops
-  from the goal speed (up to 5 cm/s) within a cycle, a velocity step whose jerk spreads
-  over the whole spectrum and would swamp the unperturbed jerk ESD above ~2 Hz. Static
+  on) to 30 ms before the cycle the admittance turns off at the goal. Not later: there the
+  cart stops from the goal speed (up to 5 cm/s) within a cycle, a velocity step whose jerk
+  spreads over the whole spectrum and would swamp the unperturbed jerk ESD above ~2 Hz.
+  Each trial also carries ``CONTEXT`` samples either side (``Trial.context``), only for the
+  Savitzky-Golay windows at its ends. Static
   task: from the start of the random wait to the end of the trial (>= 1 s of held
   posture before the onset, the perturbation and the hold after).
 - The onset is the ``perturbation.onset`` event's sample; the posture group of a static
@@ -45,6 +47,10 @@ PROTOCOL = "protocol"
 GROUND_TRUTH = "ground_truth"
 TWIN_TOPIC = "/truth/twin"
 PRE_GO_S = 0.2  # s of rest before the go cue kept in a dynamic trial
+END_BEFORE_OFF_S = 0.03  # s: a dynamic trial ends this long before the admittance turns off
+#: samples read on either side of a trial only as the Savitzky-Golay filter's context: its
+#: edge fits ring with jerks ten times the movement's, a flat floor under the jerk ESD
+CONTEXT = 50
 #: defaults of a rig file (hicdev.config) for recordings whose protocol metadata lacks them
 _DEFAULT_ADMITTANCE = {"mass": [5.0, 5.0], "damping": [20.0, 20.0], "handle_mass": [0.3, 0.3]}
 _DEFAULT_FORCE_AXES = {"map": [0, 1], "sign": [1, 1]}
@@ -53,38 +59,14 @@ _WRENCH = ("fx", "fy", "fz", "mx", "my", "mz")
 TOPICS = ("/axes", "/force", "/admittance", TWIN_TOPIC)
 
 
-class _Subset(_reader._Collect):
-    """Keeps the events and the analysis topics of a recording (the reader's own record walk)."""
-
-    def channel(self, cid, schema_id, topic, encoding, metadata):
-        if topic in TOPICS or topic == _schemas.EVENTS_TOPIC:
-            super().channel(cid, schema_id, topic, encoding, metadata)
-
-    def message(self, cid, seq, log_time, publish_time, data):
-        times = self.times.get(cid)
-        if times is not None:
-            times.append(log_time)
-            self.payloads[cid].append(data)
+#: the columns the analysis uses (_PartArrays), parsed with the read; others are parsed when first used
+_FIELDS = {"/axes": ("x1", "x2"), "/force": _WRENCH, "/admittance": ("upert1", "upert2"),
+           TWIN_TOPIC: ("trial", "x1", "x2", "f1", "f2")}
 
 
 def read_recording(path: str | Path) -> Recording:
     """The events, metadata and analysis channels of a recording (also a killed one), as arrays."""
-    sink = _Subset()
-    walk = _reader._walk_file(path, sink)
-    problems = list(walk.problems)
-    channels, units, events = {}, {}, []
-    for cid, (topic, encoding, md) in sink.channels.items():
-        if topic == _schemas.EVENTS_TOPIC:
-            decoded = _reader._loads_all(sink.payloads[cid], topic, problems)
-            for lt, ev in zip(sink.times[cid], decoded):
-                if isinstance(ev, dict):
-                    events.append({"t": lt / 1e9, "kind": ev.pop("kind", ""), **ev})
-        else:
-            channels[topic], units[topic] = _reader.decode_channel(topic, md, sink.times[cid],
-                                                                   sink.payloads[cid], problems)
-    events.sort(key=lambda e: e["t"])
-    return Recording(str(path), sink.meta, _reader.Frames.empty(), channels, units, {}, events, walk.truncated,
-                     problems)
+    return _reader.read_channels(path, (*TOPICS, _schemas.EVENTS_TOPIC), _FIELDS)
 
 
 class RecordingError(ValueError):
@@ -108,6 +90,7 @@ class SessionData:
     true_D: np.ndarray | None = None  # (n_perturbed, 2, 2) in perturbed-trial order
     true_K: np.ndarray | None = None
     incomplete: list[int] = field(default_factory=list)
+    force_lag_s: float = 0.0         # how far /force lags /axes (protocol metadata), s
 
     @property
     def perturbed(self) -> list[Trial]:
@@ -265,30 +248,32 @@ def _trial(part: _Part, arrays: _PartArrays, evs: list[dict], task: str, n: int)
         go, off = _first(evs, "cue.go"), _first(evs, "admittance.off")
         if go is None or off is None:
             raise RecordingError(f"{path}: completed trial {n} lacks its cue.go or admittance.off event")
-        sl = arrays.window(go["t"] - PRE_GO_S, off["t"])
+        sl = arrays.window(go["t"] - PRE_GO_S, off["t"] - END_BEFORE_OFF_S)
     else:
         wait, end = _first(evs, "phase.wait"), _first(evs, "trial.end")
         if wait is None or end is None:
             raise RecordingError(f"{path}: completed trial {n} lacks its phase.wait or trial.end event")
         sl = arrays.window(wait["t"], end["t"])
-    t, x = arrays.t[sl], arrays.x[sl]
-    if t.size < 2:
+    if sl.stop - sl.start < 2:
         raise RecordingError(f"{path}: trial {n} has no samples on /axes between its events")
+    ctx = min(CONTEXT, sl.start, arrays.t.size - sl.stop)
+    sl = slice(sl.start - ctx, sl.stop + ctx)
+    t, x = arrays.t[sl], arrays.x[sl]
     u_int, u_pert = arrays.u_int[sl], arrays.u_pert[sl]
     onset_ev = _first(evs, "perturbation.onset")
     start = _first(evs, "trial.start") or {}
     block = int(start.get("block", 1))
     name = f"{Path(path).name} trial {n}"
     if onset_ev is None:
-        return Trial(t, x, False, None, u_pert, u_int, group=block - 1, name=name), None, start
+        return Trial(t, x, False, None, u_pert, u_int, group=block - 1, name=name, context=ctx), None, start
     onset = int(np.searchsorted(t, onset_ev["t"] - 1e-7))
     twin = None
     rows = arrays.twin_rows(n, t)
     if rows is not None:
         idx, tx, tf = rows
         twin = Trial(t, _continue_with(x, idx, tx), False, None, None, _continue_with(u_int, idx, tf),
-                     group=block - 1, name=f"{name} (twin)")
-    trial = Trial(t, x, True, onset, u_pert, u_int, twin, group=block - 1, name=name)
+                     group=block - 1, name=f"{name} (twin)", context=ctx)
+    trial = Trial(t, x, True, onset, u_pert, u_int, twin, group=block - 1, name=name, context=ctx)
     truth = _first(evs, "truth.twin")
     return trial, truth, start
 
@@ -344,7 +329,7 @@ def read_session(paths: str | Path | Sequence[str | Path]) -> SessionData:
         admittance, [positions[g] for g in sorted(positions)], truth,
         np.array(d_true, dtype=float) if have_truth and d_true else None,
         np.array(k_true, dtype=float) if have_truth and k_true else None,
-        sorted(incomplete - set(chosen)),
+        sorted(incomplete - set(chosen)), float(md0.get("force_lag_s", 0.0)),
     )
 
 

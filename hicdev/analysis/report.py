@@ -4,10 +4,14 @@
 :func:`~hicdev.analysis.recordings.read_session`:
 
 1. the high-pass cut-offs from the jerk ESDs of the dynamic session (all trials);
-2. the static estimate of pi (T_est = 400 ms, all perturbed trials, FJI with the dynamic
-   session's cut-offs, GOM, ERD), u_ext from the force sensor (admittance off);
+2. the static estimate of pi (T_est = 400 ms, all perturbed trials, one D_q, K_q per
+   posture; FJI with the static session's own cut-offs, GOM, ERD), u_ext from the force
+   sensor (admittance off);
 3. the dynamic estimate of D_q, K_q (T_est = 115 ms, windows of 20 perturbed trials moved
-   trial by trial) with each method's pi, u_ext by eq. 4.12;
+   trial by trial) with each method's pi, u_ext from the force sensor with the rendered
+   admittance's increments for the unperturbed force (``DYNAMIC_FORCE_SOURCE``; eq. 4.12
+   alone is off by the loop's lag, fji.Interaction); both forces moved onto the positions'
+   time base by the recording's ``force_lag_s``;
 4. with ground truth (emulated rig): NRMSEs of the variational dynamics against the twins
    (Table 4.1), NAEs of pi, D_q, K_q (Table 4.3), and a reference fit of the true
    variational dynamics (perturbed minus twin) with the same estimator: the check that the
@@ -28,8 +32,8 @@ import numpy as np
 from . import metrics
 from .fji import Interaction, JerkESD, as_arm, segment, trial_signals, variational_dynamics
 from .impedance import (
-    METHODS, DynamicResult, NormalEquations, StaticResult, analyze_dynamic, analyze_static, fit_impedance,
-    report_dict, session_cutoffs,
+    METHODS, DynamicResult, NormalEquations, StaticResult, analyze_dynamic, analyze_static, fit_grouped,
+    fit_impedance, report_dict, session_cutoffs,
 )
 from .plots import write_report_plots
 from .recordings import SessionData, arm_lengths_of
@@ -42,6 +46,9 @@ WINDOW = 20
 #: already inside u_adm and is not subtracted again (0); the thesis' admittance, fed the bare
 #: sensor force, needs it (1).
 ADMITTANCE_HANDLE_TERM = 0.0
+#: u_ext of the dynamic task: the force sensor, with the increments of the rendered admittance
+#: for the unperturbed force (fji.Interaction explains why not eq. 4.12 on its own)
+DYNAMIC_FORCE_SOURCE = "sensor"
 #: Table 4.1 (simulation): averaged NRMSEs of FJI, %; Table 4.3 is quoted in docs/chapter4.md
 THESIS_NRMSE_FJI = {"dx": 1.33, "dv": 1.60, "da": 0.71, "du": 3.04}
 
@@ -97,10 +104,13 @@ def analyze_sessions(static: SessionData, dynamic: SessionData, *, arm_lengths: 
     true_pi = None
     if static.truth and "pi" in static.truth:
         true_pi = np.asarray(static.truth["pi"], dtype=float)
-    st = analyze_static(static.trials, arm, m_h_static, force_source="measured", T_est=T_EST_STATIC,
-                        methods=methods, cutoff_hz=cutoffs, true_pi=true_pi)
+    # The static task's own ESDs (held posture vs. perturbed stretch) place its FJI cut-off; one
+    # D, K per posture with a shared pi, because the arm's stiffness differs between postures.
+    st = analyze_static(static.trials, arm, m_h_static, force_source="measured", force_lag_s=static.force_lag_s,
+                        T_est=T_EST_STATIC, methods=methods, impedance_per_group=True, true_pi=true_pi)
     n_p = len(dynamic.perturbed)
-    dy = analyze_dynamic(dynamic.trials, st.pi_by_method(), arm, m_adm, d_adm, m_h, T_est=T_EST_DYNAMIC,
+    dy = analyze_dynamic(dynamic.trials, st.pi_by_method(), arm, m_adm, d_adm, _diag(adm["handle_mass"]),
+                         force_source=DYNAMIC_FORCE_SOURCE, force_lag_s=dynamic.force_lag_s, T_est=T_EST_DYNAMIC,
                          window=min(window, n_p), methods=methods, cutoff_hz=cutoffs,
                          true_D=dynamic.true_D, true_K=dynamic.true_K)
     truth_fit = None
@@ -128,23 +138,24 @@ def _true_variationals(session: SessionData, interaction: Interaction, arm, T_es
 
 def _truth_fit(static: SessionData, dynamic: SessionData, arm, true_pi: np.ndarray, window: int) -> TruthFit:
     adm = dynamic.admittance
-    inter = Interaction(_diag(adm["handle_mass"]) * ADMITTANCE_HANDLE_TERM, _diag(adm["mass"]),
-                        _diag(adm["damping"]), "admittance")
+    inter = Interaction(_diag(adm["handle_mass"]), _diag(adm["mass"]), _diag(adm["damping"]),
+                        DYNAMIC_FORCE_SOURCE, dynamic.force_lag_s)
     parts = [NormalEquations.from_variational(v) for v in _true_variationals(dynamic, inter, arm, T_EST_DYNAMIC)]
     fits = [fit_impedance(NormalEquations.total(parts[w:w + window]), true_pi) for w in range(len(parts) - window + 1)]
     d = np.array([f.D for f in fits])
     k = np.array([f.K for f in fits])
     td, tk = dynamic.true_D, dynamic.true_K
-    nae_d = np.mean([metrics.nae(td[w:w + window].mean(0), d[w], np.abs(td[w:w + window]).max(0))
+    nae_d = np.mean([metrics.window_nae(td[w:w + window], d[w])
                      for w in range(len(fits))], axis=0) * 100.0
-    nae_k = np.mean([metrics.nae(tk[w:w + window].mean(0), k[w], np.abs(tk[w:w + window]).max(0))
+    nae_k = np.mean([metrics.window_nae(tk[w:w + window], k[w])
                      for w in range(len(fits))], axis=0) * 100.0
     pi = None
     if static.has_twins:
-        s_inter = Interaction(_diag(static.admittance["handle_mass"]), source="measured")
+        s_inter = Interaction(_diag(static.admittance["handle_mass"]), source="measured",
+                              force_lag_s=static.force_lag_s)
         s_parts = [NormalEquations.from_variational(v)
                    for v in _true_variationals(static, s_inter, arm, T_EST_STATIC)]
-        pi = fit_impedance(NormalEquations.total(s_parts)).pi
+        pi = fit_grouped(s_parts, [t.group for t in static.perturbed]).pi
     return TruthFit(pi, d.mean(0), k.mean(0), nae_d, nae_k)
 
 

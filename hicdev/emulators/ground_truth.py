@@ -69,13 +69,13 @@ class Twin:
 class _AxisTwin:
     """One drive's cart under its inner PD loop, as CopleyDriveNode._track runs it (same operations)."""
 
-    __slots__ = ("x", "v", "inv_m", "b", "limit", "kp", "kd", "n", "h", "x_prev", "x_target", "cpm_emu",
+    __slots__ = ("x", "v", "m", "inv_m", "b", "limit", "kp", "kd", "n", "h", "x_prev", "x_target", "cpm_emu",
                  "cpm_drv", "inv_cpm_drv", "lo", "hi", "pos", "vel")
 
     def __init__(self, drive, driver_sign: int, driver_axis) -> None:
         c = drive.cart
         self.x, self.v = c.position, c.velocity
-        self.inv_m, self.b, self.limit = c._inv_mass, c.viscous, c.force_limit
+        self.m, self.inv_m, self.b, self.limit = c.mass, c._inv_mass, c.viscous, c.force_limit
         self.kp, self.kd = drive.kp, drive.kd
         self.n, self.h = drive._n, drive._h
         self.x_prev, self.x_target = drive._x_prev, drive._x_target
@@ -91,6 +91,9 @@ class _AxisTwin:
         if lo < hi:
             t = lo if t < lo else hi if t > hi else t
         self.x_target = t / self.cpm_emu
+
+    def set_added_mass(self, kg: float) -> None:
+        self.inv_m = 1.0 / (self.m + kg)  # as CartAxis.set_added_mass
 
     def advance(self, dt: float, fext: float) -> None:
         n, h = self.n, self.h
@@ -230,6 +233,8 @@ class GroundTruth:
         rows = [(a1.pos, a2.pos, a1.vel, a2.vel, aa[0], aa[1], au[0], au[1], f[0], f[1])]
         ksums = []
         cycles = sim.cycles
+        rigid = sim.rigid_grip
+        acc = sim.acceleration
         for k in range(n):
             # controller, cycle k: the admittance without the perturbation (Admittance.update)
             if admittance:
@@ -257,9 +262,18 @@ class GroundTruth:
             hand = arm.step((cycles + k) * dt, dt, (a1.x, a2.x), v0)
             if k < n_truth:
                 ksums.append(arm.impedance_sums())
-            a1.advance(dt, hand[0])
-            a2.advance(dt, hand[1])
+            if rigid:  # as LinearAxesSim.advance
+                l11, l12, l22 = arm.endpoint_inertia
+                a1.set_added_mass(l11)
+                a2.set_added_mass(l22)
+                a1.advance(dt, hand[0] - l12 * acc[1])
+                a2.advance(dt, hand[1] - l12 * acc[0])
+            else:
+                a1.advance(dt, hand[0])
+                a2.advance(dt, hand[1])
             acc = ((a1.v - v0[0]) / dt, (a2.v - v0[1]) / dt)
+            if rigid:
+                hand = arm.follow((a1.x, a2.x), (a1.v, a2.v), acc)
             s = (hand[0] - hm[0] * acc[0], hand[1] - hm[1] * acc[1])
             jr3.advance(dt, j.axis_sign[0] * s[0], j.axis_sign[1] * s[1])
             f = list(jr3.publish())

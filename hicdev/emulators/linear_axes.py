@@ -4,10 +4,14 @@ The physics are coupled here and nowhere else: on every SYNC the participant
 pushes on the handle, the two carts move under their drives' position loops
 and that force, and the JR3 measures the force through the sensor (the hand's
 force minus the inertial force of the handle above the sensor, eq. 4.12).
+With a rigid grip the arm's endpoint inertia moves with the carts and its
+active force pushes them; the hand's force follows from their acceleration.
 Each node then answers on the wire exactly as the real device would.
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 from hicdev.emulators.copley import CopleyDriveNode
 from hicdev.emulators.jr3 import Jr3BoardNode
@@ -49,7 +53,13 @@ class LinearAxesSim(NodeGroup):
         self._map = j.axis_map
         self._sign = j.axis_sign
         self.hand_force = (0.0, 0.0)
+        self.acceleration = (0.0, 0.0)  # of the carts over the last cycle (m/s^2)
+        grip = getattr(self.participant, "grip", None)
+        self.rigid_grip = bool(getattr(grip, "rigid", False))
         self._reset_done = False
+        # Instructions from another process (hicdev/wire/participant_link.py): appended by the
+        # link's thread, applied here at the start of the next cycle, before the participant steps.
+        self.inbox: deque = deque()
         super().__init__([*self.drives, self.jr3], period=self._period)
 
     def _period(self) -> float:
@@ -69,15 +79,33 @@ class LinearAxesSim(NodeGroup):
         if not self._reset_done:
             self.participant.reset(self.t, pos)
             self._reset_done = True
-        f = self.participant.step(self.t, dt, pos, vel)
-        self.hand_force = f
-        d1.external_force = f[0]
-        d2.external_force = f[1]
+        p = self.participant
+        if self.inbox:  # one truth test per cycle when nobody speaks
+            inbox = self.inbox
+            while inbox:
+                p.instruct(inbox.popleft())
+        f = p.step(self.t, dt, pos, vel)
+        if self.rigid_grip:
+            # The arm moves with the handle: its endpoint inertia rides on the carts
+            # (the cross term with the other axis' last acceleration) and its active
+            # force pushes them; the hand's force follows from where they went.
+            l11, l12, l22 = p.endpoint_inertia
+            d1.cart.set_added_mass(l11)
+            d2.cart.set_added_mass(l22)
+            d1.external_force = f[0] - l12 * self.acceleration[1]
+            d2.external_force = f[1] - l12 * self.acceleration[0]
+        else:
+            d1.external_force = f[0]
+            d2.external_force = f[1]
         d1.advance(dt)
         d2.advance(dt)
-        # Through the sensor: hand force minus the handle's inertial force.
         a1 = (d1.velocity - vel[0]) / dt
         a2 = (d2.velocity - vel[1]) / dt
+        self.acceleration = (a1, a2)
+        if self.rigid_grip:
+            f = p.follow((d1.position, d2.position), (d1.velocity, d2.velocity), (a1, a2))
+        self.hand_force = f
+        # Through the sensor: hand force minus the handle's inertial force.
         fs = (f[0] - self.handle_mass[0] * a1, f[1] - self.handle_mass[1] * a2)
         w = self.jr3.applied_wrench
         w[self._map[0]] = self._sign[0] * fs[0]

@@ -356,6 +356,21 @@ def prepare(proto: ProtocolFile, cfg: RigConfig, seed: int | None, resume: str |
     return rp.plan, rp.plan.from_trial(rp.next_trial), rp.seed, rp.part, rp.session_id, rp.next_trial, rp.previous
 
 
+def force_lag_s(rig: RigConfig) -> float:
+    """How far the recorded interaction force lags the recorded positions (s), for the analysis.
+
+    The JR3 firmware filter's time constant; an emulated JR3 also reports the force
+    averaged over the cycle before the SYNC, half a period behind the positions latched
+    at it (emulators/linear_axes.py).
+    """
+    from hicdev.specs.jr3 import filter_lag_s
+
+    lag = filter_lag_s(rig.jr3.cutoff_hz)
+    if rig.rig.emulated or rig.rig.emulator_peer:
+        lag += 0.5 * rig.period
+    return lag
+
+
 def protocol_metadata(proto: ProtocolFile, plan: Plan, seed: int, part: int, session_id: str,
                       first_trial: int, previous: str, origin, rig: RigConfig | None = None) -> dict[str, str]:
     extra = {}
@@ -364,7 +379,8 @@ def protocol_metadata(proto: ProtocolFile, plan: Plan, seed: int, part: int, ses
         extra = {"admittance": json.dumps({"mass": list(a.mass), "damping": list(a.damping),
                                            "handle_mass": list(a.handle_mass)}),
                  "force_axes": json.dumps({"map": list(rig.jr3.axis_map), "sign": list(rig.jr3.axis_sign)}),
-                 "period_s": repr(rig.period)}
+                 "period_s": repr(rig.period),
+                 "force_lag_s": repr(force_lag_s(rig))}
     return {**extra, "name": proto.name, "file": proto.source, "text": proto.text, "task": proto.task.kind,
             "seed": str(seed), "seed_tree": seeds.SEED_TREE_DOC, "plan": plan.to_json(),
             "trials": str(len(plan.trials)), "session_id": session_id, "part": str(part),
@@ -481,7 +497,8 @@ def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | N
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from None
     except DeviceError as exc:
-        raise click.ClickException(f"rig bring-up failed: {exc}") from None
+        # at bring-up or later (a participant link that died): the rig was closed, drives disabled
+        raise click.ClickException(f"rig failure, drives disabled: {exc}") from None
     for line in format_summary(run, cfg.source, path):
         click.echo(line, err=True)
     if not run.completed:

@@ -1,6 +1,6 @@
 """One linear axis: a cart of mass m on a rail with viscous friction, pushed by a motor.
 
-m x'' = F_motor + F_external - b x'  with |F_motor| <= force_limit.
+(m + m_added) x'' = F_motor + F_external - b x'  with |F_motor| <= force_limit.
 
 Scalar Python on purpose: a drive emulator calls :meth:`CartAxis.step` four
 times per millisecond of simulated time, where a numpy call on one scalar
@@ -15,7 +15,8 @@ import math
 class CartAxis:
     """Mass ``mass`` (kg), viscous friction ``viscous`` (N s/m), motor force limit ``force_limit`` (N)."""
 
-    __slots__ = ("mass", "viscous", "force_limit", "position", "velocity", "motor_force", "_inv_mass")
+    __slots__ = ("mass", "viscous", "force_limit", "position", "velocity", "motor_force", "added_mass",
+                 "_inv_mass")
 
     def __init__(self, mass: float, viscous: float = 0.0, force_limit: float = math.inf,
                  position: float = 0.0, velocity: float = 0.0):
@@ -28,10 +29,16 @@ class CartAxis:
         self.mass = float(mass)
         self.viscous = float(viscous)
         self.force_limit = float(force_limit)
+        self.added_mass = 0.0  # kg moving with the cart, e.g. a rigidly held arm (set_added_mass)
         self._inv_mass = 1.0 / self.mass
         self.position = float(position)
         self.velocity = float(velocity)
         self.motor_force = 0.0  # the force applied in the last step, after the limit
+
+    def set_added_mass(self, kg: float) -> None:
+        """Mass that moves with the cart from now on (a rigidly attached arm's endpoint inertia)."""
+        self.added_mass = kg
+        self._inv_mass = 1.0 / (self.mass + kg)
 
     def reset(self, position: float = 0.0, velocity: float = 0.0) -> None:
         self.position = float(position)

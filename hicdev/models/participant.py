@@ -25,6 +25,7 @@ from typing import Callable
 import numpy as np
 
 from hicdev.models import tasks
+from hicdev.models.arm import jacobian as arm_jacobian
 from hicdev.models.arm import (ArmParams, desired_joint_trajectory, forward_kinematics,
                                inverse_dynamics, inverse_kinematics, jacobian_np, mass_matrix_np,
                                to_cartesian)
@@ -78,10 +79,16 @@ class _JointPlan:
 
 @dataclass(frozen=True)
 class GripParams:
-    """The hand on the handle: a stiff, damped spring (N/m, N s/m)."""
+    """The hand on the handle: a stiff, damped spring (N/m, N s/m), or ``rigid``.
+
+    Rigid, the hand moves with the handle (the thesis' simulated manipulandum, 4.5.2):
+    the arm is then no body of its own but the endpoint inertia and active force it
+    adds to the carts (:meth:`ArmParticipant.step`, :meth:`ArmParticipant.follow`).
+    """
 
     stiffness: float = 4000.0
     damping: float = 40.0
+    rigid: bool = False
 
     def __post_init__(self) -> None:
         if not self.stiffness > 0 or self.damping < 0:
@@ -97,13 +104,16 @@ class ArmParticipant:
     on the handle, ``env_mass``/``env_damping`` the internal model of the
     handle used for the feedforward (the thesis' admittance, 5 kg and
     20 N s/m), ``control_period`` the dt the rig steps with, ``substeps`` arm
-    integration steps per control period.
+    integration steps per control period, ``reach_duration_cv`` and
+    ``reach_path_sd`` (m) the trial-to-trial spread of a reach's duration and of
+    its sideways bow (0: every reach is the instructed minimum-jerk one).
     """
 
     def __init__(self, arm: ArmParams | None = None, muscles: MuscleParams | None = None, seed: int = 0,
                  handle_origin: tuple[float, float] = (0.0, 0.45), grip: GripParams | None = None,
                  env_mass: float = 5.0, env_damping: float = 20.0, control_period: float = 1e-3,
-                 substeps: int = 1, initial_task: dict | None = None) -> None:
+                 substeps: int = 1, initial_task: dict | None = None, reach_duration_cv: float = 0.0,
+                 reach_path_sd: float = 0.0) -> None:
         self.arm = arm or ArmParams()
         self.muscles = muscles or MuscleParams()
         self.grip = grip or GripParams()
@@ -116,6 +126,13 @@ class ArmParticipant:
         if env_mass < 0 or env_damping < 0:
             raise ValueError("env_mass and env_damping must be >= 0")
         self.seed = seed
+        if not (0.0 <= reach_duration_cv <= 0.2 and 0.0 <= reach_path_sd <= 0.05):
+            raise ValueError(f"reach_duration_cv must lie in [0, 0.2] and reach_path_sd in [0, 0.05] m, "
+                             f"got {reach_duration_cv!r}, {reach_path_sd!r}")
+        # Human reaches differ from trial to trial (the thesis drives its arm with 50 recorded
+        # reaches, Remark 4.6): each reach may draw its duration and a sideways bow.
+        self.reach_duration_cv, self.reach_path_sd = float(reach_duration_cv), float(reach_path_sd)
+        self._reach_rng = np.random.default_rng([seed, 4])
         self.handle_origin = (float(handle_origin[0]), float(handle_origin[1]))
         self.env_mass, self.env_damping = float(env_mass), float(env_damping)
         self.control_period = float(control_period)
@@ -146,10 +163,13 @@ class ArmParticipant:
         muscles = MuscleParams(alpha_k=cfg.alpha_k, delay=cfg.delay, noise_gain=cfg.alpha_v,
                                noise_cutoff=cfg.noise_cutoff_hz)
         grip = GripParams(getattr(cfg, "grip_stiffness", GripParams.stiffness),
-                          getattr(cfg, "grip_damping", GripParams.damping))
+                          getattr(cfg, "grip_damping", GripParams.damping),
+                          rigid=getattr(cfg, "grip", "spring") == "rigid")
         return cls(muscles=muscles, seed=seed, handle_origin=tuple(cfg.handle_origin), grip=grip,
                    env_mass=getattr(cfg, "env_mass", 5.0), env_damping=getattr(cfg, "env_damping", 20.0),
-                   initial_task=getattr(cfg, "task", None))
+                   initial_task=getattr(cfg, "task", None),
+                   reach_duration_cv=getattr(cfg, "reach_duration_cv", 0.0),
+                   reach_path_sd=getattr(cfg, "reach_path_sd", 0.0))
 
     # ---- interface -------------------------------------------------------
 
@@ -167,6 +187,8 @@ class ArmParticipant:
         self._sub = 0
         self._ksum = (0.0, 0.0, 0.0)
         self._force = (0.0, 0.0)
+        self._active = (0.0, 0.0)
+        self.endpoint_inertia = (0.0, 0.0, 0.0)
         if self._plan is None or self._initial_task is not None:
             self._set_plan(tasks.hold_plan((hx, hy)))
         self._ready = True
@@ -183,6 +205,29 @@ class ArmParticipant:
         if "task" in instruction:
             self._initial_task = None  # an explicit instruction replaces the configured one
             getattr(self, f"_task_{instruction['task']}")(instruction)
+
+    @staticmethod
+    def validate(instruction: dict) -> None:
+        """Raise ValueError if :meth:`instruct` would refuse ``instruction``; touches no participant.
+
+        The keys, and the values of the points and times a task takes. An emulator
+        in another process checks an instruction with this before it acknowledges
+        it (hicdev/wire/participant_link.py), so a refusal reaches the controller.
+        """
+        ArmParticipant._validate(instruction)
+        if instruction.get("task") == "reach" and "goal" not in instruction:
+            raise ValueError("task 'reach' needs a 'goal' [x1, x2] in arm coordinates (m)")
+        for key in ("target", "start", "goal", "center"):
+            if key in instruction:
+                tasks.check_point(key, instruction[key])
+        for key in ("move_time", "duration", "radius", "rate", "lead_in"):
+            if key in instruction:
+                try:
+                    value = float(instruction[key])
+                except (TypeError, ValueError):
+                    value = math.nan
+                if not math.isfinite(value):
+                    raise ValueError(f"{key} must be a finite number, got {instruction[key]!r}")
 
     @staticmethod
     def _validate(instruction: dict) -> None:
@@ -230,6 +275,11 @@ class ArmParticipant:
         v = self._v
         cos, sin = math.cos, math.sin
         fsx = fsy = 0.0
+        rigid = self.grip.rigid
+        tau1s = tau2s = 0.0
+        if rigid:  # torques at mid-substep, where the substep's mean acceleration belongs
+            q1 += 0.5 * h * dq1
+            q2 += 0.5 * h * dq2
         k0 = int(round((t - self._plan_t0) / PLAN_DT))
         kS = kE = kB = 0.0
         ring_i, sub = self._ring_i, self._sub
@@ -276,6 +326,13 @@ class ArmParticipant:
             dB = (a4 - a5) + (k_4 + k_5) * sb
             tau1 = rs * dS + rb1 * dB
             tau2 = re * dE + rb2 * dB
+            if rigid:  # the handle moves the arm: joints extrapolated over the substeps
+                tau1s += tau1
+                tau2s += tau2
+                q1 += h * dq1
+                q2 += h * dq2
+                kS, kE, kB = k_0 + k_1, k_2 + k_3, k_4 + k_5
+                continue
             # hand, grip force on the hand, torques
             c1, s1 = cos(q1), sin(q1)
             c12, s12 = cos(q1 + q2), sin(q1 + q2)
@@ -298,12 +355,73 @@ class ArmParticipant:
             q1 += h * dq1
             q2 += h * dq2
             kS, kE, kB = k_0 + k_1, k_2 + k_3, k_4 + k_5
-        self._q = [q1, q2, dq1, dq2]
         self._v = v
         self._ring_i, self._sub = ring_i, sub
         self._ksum = (kS, kE, kB)
         self.t = t + dt
+        if rigid:
+            self._active = self._endpoint_dynamics(tau1s / nsub, tau2s / nsub)
+            return self._active
+        self._q = [q1, q2, dq1, dq2]
         self._force = (-fsx / nsub, -fsy / nsub)
+        return self._force
+
+    # ---- rigid grip -------------------------------------------------------
+
+    def _endpoint_dynamics(self, tau1: float, tau2: float) -> tuple[float, float]:
+        """Active endpoint force for the joint torques at the state of the step's start.
+
+        With the hand fixed to the handle, x'' = J q'' + J' q' and M q'' = tau - C q' +
+        J^T f (f: the handle's force on the hand) give the hand's force on the handle
+        -f = F_act - Lambda x'', Lambda = J^-T M J^-1 the endpoint inertia (kept in
+        ``endpoint_inertia``) and F_act = J^-T (tau - C q') + Lambda J' q'.
+        """
+        l1, l2 = self.arm.l1, self.arm.l2
+        p1, p2, p3 = self._bip
+        q1, q2, dq1, dq2 = self._q
+        c1, s1 = math.cos(q1), math.sin(q1)
+        c12, s12 = math.cos(q1 + q2), math.sin(q1 + q2)
+        j11, j12 = -l1 * s1 - l2 * s12, -l2 * s12
+        j21, j22 = l1 * c1 + l2 * c12, l2 * c12
+        det_j = j11 * j22 - j12 * j21
+        # J^-1 = [[i11, i12], [i21, i22]]
+        i11, i12, i21, i22 = j22 / det_j, -j12 / det_j, -j21 / det_j, j11 / det_j
+        c2, s2 = math.cos(q2), math.sin(q2)
+        m11, m12, m22 = p1 + p2 + 2.0 * p3 * c2, p2 + p3 * c2, p2
+        hh = p3 * s2
+        n1 = tau1 + hh * (dq2 * dq1 + (dq1 + dq2) * dq2)  # tau - C q'
+        n2 = tau2 - hh * dq1 * dq1
+        # M J^-1 and Lambda = J^-T (M J^-1)
+        a11, a12 = m11 * i11 + m12 * i21, m11 * i12 + m12 * i22
+        a21, a22 = m12 * i11 + m22 * i21, m12 * i12 + m22 * i22
+        lam11, lam12 = i11 * a11 + i21 * a21, i11 * a12 + i21 * a22
+        lam22 = i12 * a12 + i22 * a22
+        w = dq1 + dq2  # J' q'
+        jd1 = -l1 * c1 * dq1 * dq1 - l2 * c12 * w * w
+        jd2 = -l1 * s1 * dq1 * dq1 - l2 * s12 * w * w
+        f1 = i11 * n1 + i21 * n2 + lam11 * jd1 + lam12 * jd2
+        f2 = i12 * n1 + i22 * n2 + lam12 * jd1 + lam22 * jd2
+        self.endpoint_inertia = (lam11, lam12, lam22)
+        return (f1, f2)
+
+    def follow(self, handle_pos: tuple[float, float], handle_vel: tuple[float, float],
+               handle_acc: tuple[float, float]) -> tuple[float, float]:
+        """Rigid grip: put the arm where the handle went; returns the hand's force on the handle (N).
+
+        The rig calls this after the carts moved under the step's active force and
+        endpoint inertia: joints from the handle (eqs. 2.24-2.25, q' = J^-1 x'), force
+        F_act - Lambda x'' with the handle's acceleration over the step.
+        """
+        hx, hy = handle_pos[0] + self.handle_origin[0], handle_pos[1] + self.handle_origin[1]
+        q1, q2 = inverse_kinematics(self.arm, hx, hy)
+        j11, j12, j21, j22 = arm_jacobian(self.arm, q1, q2)
+        det_j = j11 * j22 - j12 * j21
+        vx, vy = handle_vel
+        self._q = [q1, q2, (j22 * vx - j12 * vy) / det_j, (j11 * vy - j21 * vx) / det_j]
+        lam11, lam12, lam22 = self.endpoint_inertia
+        a1, a2 = handle_acc
+        f1, f2 = self._active
+        self._force = (f1 - lam11 * a1 - lam12 * a2, f2 - lam12 * a1 - lam22 * a2)
         return self._force
 
     def ground_truth(self) -> dict:
@@ -406,8 +524,13 @@ class ArmParticipant:
         if "goal" not in ins:
             raise ValueError("task 'reach' needs a 'goal' [x1, x2] in arm coordinates (m)")
         start = ins.get("start", self._current_desired_x())
-        self._set_plan(tasks.reach_plan(start, ins["goal"], float(ins.get("duration", tasks.REACH_DURATION))),
-                       name="reach")
+        duration = float(ins.get("duration", tasks.REACH_DURATION))
+        deviation = 0.0
+        if self.reach_duration_cv or self.reach_path_sd:  # this reach's own duration and path
+            n_t, n_p = self._reach_rng.standard_normal(2)
+            duration *= min(1.3, max(0.7, 1.0 + self.reach_duration_cv * n_t))
+            deviation = self.reach_path_sd * n_p
+        self._set_plan(tasks.curved_reach_plan(start, ins["goal"], duration, deviation), name="reach")
 
     def _task_track_reference(self, ins: dict) -> None:
         ref = tasks.reference_plan(ins.get("center", self.handle_origin),
@@ -456,7 +579,7 @@ def simulate(participant: ArmParticipant, duration: float, instructions: list[tu
     time reaches them; ``force(t, hand_arm_xy)`` is an external force (N) on
     the cart (e.g. a perturbation). ``start`` is the initial handle position
     in arm coordinates (default: the rig origin). Returns arrays: t, cart
-    (arm coordinates), force (of the hand on the cart), ksum (summed pair
+    (arm coordinates, before the step), force (of the hand on the cart), ksum (summed pair
     stiffness after each step, see :func:`k_q_from_sums`), q (joint angles
     after each step) and desired (desired hand position at each step).
     """
@@ -477,6 +600,7 @@ def simulate(participant: ArmParticipant, duration: float, instructions: list[tu
     participant.reset(t0, (px, py))
     j = 0
     step = participant.step
+    rigid = participant.grip.rigid
     next_ins = pending[0][0] if pending else math.inf
     for i in range(n):
         t = t0 + i * dt
@@ -485,13 +609,28 @@ def simulate(participant: ArmParticipant, duration: float, instructions: list[tu
                 participant.instruct(pending[j][1])
                 j += 1
             next_ins = pending[j][0] if j < len(pending) else math.inf
+        before = (px + ox, py + oy)
         fx, fy = step(t, dt, (px, py), (vx, vy))
+        if rigid:  # (M + Lambda) x'' = F_act + force - D x'
+            l11, l12, l22 = participant.endpoint_inertia
+            ex, ey = force(t, (px + ox, py + oy)) if force is not None else (0.0, 0.0)
+            r1, r2 = fx + ex - cart_damping * vx, fy + ey - cart_damping * vy
+            m11, m22 = cart_mass + l11, cart_mass + l22
+            det = m11 * m22 - l12 * l12
+            ax, ay = (m22 * r1 - l12 * r2) / det, (m11 * r2 - l12 * r1) / det
+            vx += dt * ax
+            vy += dt * ay
+            px += dt * vx
+            py += dt * vy
+            fx, fy = participant.follow((px, py), (vx, vy), (ax, ay))
         out_t[i] = t
-        out_x[i] = (px + ox, py + oy)
+        out_x[i] = before
         out_f[i] = (fx, fy)
         out_k[i] = participant._ksum
         out_q[i] = participant._q
         out_d[i] = (participant._plan, participant._plan_t0, participant._relaxed)
+        if rigid:
+            continue
         if force is not None:
             ex, ey = force(t, (px + ox, py + oy))
             fx += ex

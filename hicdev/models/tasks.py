@@ -85,6 +85,28 @@ def reach_plan(start=REACH_START, goal=REACH_GOAL, duration: float = REACH_DURAT
     return CartesianPlan(*min_jerk(start, goal, duration, t), dt)
 
 
+def curved_reach_plan(start, goal, duration: float, deviation: float, dt: float = 1e-3) -> CartesianPlan:
+    """A minimum-jerk reach whose path bows ``deviation`` metres sideways at mid-movement.
+
+    The bow 64 s^3 (1 - s)^3 (s = t / duration) has zero value, slope and curvature at
+    both ends, so the reach still starts and ends at rest with zero acceleration.
+    """
+    plan = reach_plan(start, goal, duration, dt)
+    if deviation == 0.0:
+        return plan
+    d = np.asarray(check_point("goal", goal)) - np.asarray(check_point("start", start))
+    length = float(np.hypot(*d))
+    if length == 0.0:
+        return plan
+    side = np.array([-d[1], d[0]]) / length  # left of the movement direction
+    s = np.clip(np.arange(len(plan.x)) * dt / duration, 0.0, 1.0)[:, None]
+    bow = 64.0 * (s**3 - 3 * s**4 + 3 * s**5 - s**6)
+    bow_v = 64.0 * (3 * s**2 - 12 * s**3 + 15 * s**4 - 6 * s**5) / duration
+    bow_a = 64.0 * (6 * s - 36 * s**2 + 60 * s**3 - 30 * s**4) / duration**2
+    return CartesianPlan(plan.x + deviation * bow * side, plan.v + deviation * bow_v * side,
+                         plan.a + deviation * bow_a * side, dt)
+
+
 def reference_path(center=(0.0, 0.45), radius: float = REFERENCE_RADIUS,
                    rate: float = REFERENCE_RATE, dt: float = 1e-3) -> np.ndarray:
     """One period of the raw reference path of Fig. 3.4 (N x 2), constant angular rate.

@@ -271,6 +271,17 @@ def filter_alpha(cutoff_hz: float, tick_s: float = FILTER_TICK_S) -> float:
     return tick_s / (tick_s + 1.0 / (2.0 * math.pi * cutoff_hz))
 
 
+def filter_lag_s(cutoff_hz: float) -> float:
+    """How long the filtered force lags the applied one at low frequencies (s): 1/(2 pi f_c).
+
+    The firmware's y += alpha (x - y) every tick has a group delay of tick (1 - alpha) /
+    alpha at DC, which with :func:`filter_alpha` is exactly the time constant.
+    """
+    if cutoff_hz <= 0:
+        return 0.0
+    return 1.0 / (2.0 * math.pi * cutoff_hz)
+
+
 def load_dbc():
     """The cantools database of node 1 with the NEW map (cantools imported only here)."""
     import cantools
