@@ -55,8 +55,11 @@ class Session:
             from hicdev.recording import Recorder
             from hicdev.recording.background import BackgroundRecorder
 
-            make = BackgroundRecorder if background_recorder else Recorder
-            self.recorder = make(str(out), metadata=self._metadata(command, extra_metadata))
+            metadata = self._metadata(command, extra_metadata)
+            if background_recorder:
+                self.recorder = BackgroundRecorder(str(out), metadata=metadata, wait_when_behind=lockstep)
+            else:
+                self.recorder = Recorder(str(out), metadata=metadata)
         self.closed = False
         try:
             self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)

@@ -136,3 +136,53 @@ def test_a_stalled_recorder_raises_instead_of_freezing_the_loop(tmp_path):
         os.kill(rec._proc.pid, signal.SIGCONT)
         rec._proc.kill()
         rec._proc.wait()
+
+
+def test_in_lockstep_the_loop_waits_for_a_recorder_that_is_behind(tmp_path, monkeypatch):
+    """wait_when_behind (lockstep sessions): a child paused for a while costs time, not the recording."""
+    import contextlib
+    import threading
+    import time
+
+    from hicdev.recording import background
+    from hicdev.recording.reader import read_recording
+
+    monkeypatch.setattr(background, "STALL_TIMEOUT", 20.0)
+    rec = BackgroundRecorder(tmp_path / "behind.mcap", flush_interval=0.001, wait_when_behind=True)
+    ch = rec.define_channel("/x", {"a": "m"})
+    os.kill(rec._proc.pid, signal.SIGSTOP)
+    threading.Timer(1.0, os.kill, (rec._proc.pid, signal.SIGCONT)).start()  # the machine frees up
+    n = 60000
+    t0 = time.monotonic()
+    try:
+        for k in range(n):
+            t = k * 1e-4
+            rec.frame(t, 0x185, b"\x01\x02\x03\x04\x05\x06" * 40, True)  # big batches fill the socket
+            ch.write(t, (t,))
+            rec.tick(t)
+        rec.close()
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(rec._proc.pid, signal.SIGCONT)
+    assert time.monotonic() - t0 > 0.9  # it did wait for the paused child
+    assert len(read_recording(tmp_path / "behind.mcap").channels["/x"]["a"]) == n
+
+
+def test_in_lockstep_a_recorder_that_takes_nothing_is_still_an_error(tmp_path, monkeypatch):
+    from hicdev.recording import background
+
+    monkeypatch.setattr(background, "STALL_TIMEOUT", 0.5)
+    rec = BackgroundRecorder(tmp_path / "stuck.mcap", flush_interval=0.001, wait_when_behind=True)
+    ch = rec.define_channel("/x", {"a": "m"})
+    os.kill(rec._proc.pid, signal.SIGSTOP)
+    try:
+        with pytest.raises(RecordingError, match="took no data for 0.5 s"):
+            for k in range(200000):
+                t = k * 1e-4
+                rec.frame(t, 0x185, b"\x01\x02\x03\x04\x05\x06" * 40, True)
+                ch.write(t, (t,))
+                rec.tick(t)
+    finally:
+        os.kill(rec._proc.pid, signal.SIGCONT)
+        rec._proc.kill()
+        rec._proc.wait()

@@ -33,6 +33,7 @@ from hicdev.recording.writer import Recorder, SampleBuffer, _check_metadata, enc
 
 
 MAX_BACKLOG = 40  # batches waiting for the child (40 x 50 ms = 2 s of data) before it is an error
+STALL_TIMEOUT = 30.0  # s without the child taking a batch while the loop waits for it (lockstep)
 
 
 class RecordingError(RuntimeError):
@@ -105,8 +106,11 @@ class BackgroundRecorder:
 
     def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
                  flush_interval: float = 0.05, deterministic: bool = True, compression: str = "zstd",
-                 digits: int = 12):
+                 digits: int = 12, wait_when_behind: bool = False):
         self.path = Path(path)
+        # Lockstep runs in simulated time: the loop may wait for the child (a busy
+        # machine starves the niced recorder) instead of failing; in real time never.
+        self.wait_when_behind = wait_when_behind
         self.flush_interval = float(flush_interval)
         self.child_cpu_s = 0.0
         kwargs = dict(metadata=metadata, flush_interval=flush_interval, deterministic=deterministic,
@@ -214,10 +218,21 @@ class BackgroundRecorder:
             if not block and not select.select((), (self._conn.fileno(),), (), 0)[1]:
                 break
             self._send(self._backlog.popleft())
+        if len(self._backlog) > MAX_BACKLOG and self.wait_when_behind:
+            self._wait_for_child(MAX_BACKLOG // 2)
         if len(self._backlog) > MAX_BACKLOG:
             raise RecordingError(f"recording {self.path}: the recorder process has not taken "
                                  f"{len(self._backlog)} batches ({len(self._backlog) * self.flush_interval:.1f} s of "
                                  "data); is the disk stalled?")
+
+    def _wait_for_child(self, keep: int) -> None:
+        """Hand batches over, waiting for the child, until ``keep`` remain (STALL_TIMEOUT per batch)."""
+        while len(self._backlog) > keep:
+            if not select.select((), (self._conn.fileno(),), (), STALL_TIMEOUT)[1]:
+                self._check_child()
+                raise RecordingError(f"recording {self.path}: the recorder process took no data for "
+                                     f"{STALL_TIMEOUT:g} s; is the disk stalled?")
+            self._send(self._backlog.popleft())
 
     def close(self) -> None:
         """Flush, let the child finish the file, wait for it. Idempotent; raises RecordingError on failure."""
