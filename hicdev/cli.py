@@ -118,6 +118,8 @@ def emulate(rig_kind: str, rig_file: str, bus: str | None, lockstep: bool, durat
         emu.close()
         click.echo(f"served {emu.sim.cycles} SYNC cycles"
                    + (f", {heard} instructions" if heard is not None else ""), err=True)
+        for t, ins, why in emu.sim.refused_instructions:
+            click.echo(f"the participant could not follow {ins} at t = {t:.3f} s: {why}", err=True)
 
 
 @main.command()

@@ -284,3 +284,16 @@ def test_protocol_in_two_processes_reaches_like_one_process(tmp_path):
     events = [(e["t"], e["kind"]) for e in one.events if not e["kind"].startswith("truth.")]
     assert events == [(e["t"], e["kind"]) for e in two.events]
 
+
+
+def test_an_instruction_the_arm_cannot_follow_is_kept_not_raised_in_the_emulator():
+    """It passed the link's static checks; applying it fails (a goal out of reach): the rig goes on."""
+    from hicdev.emulators.linear_axes import LinearAxesSim
+
+    sim = LinearAxesSim(load_rig(REPO / "rigs" / "linear-axes-arm.toml"))
+    sim.advance(1e-3)
+    far = {"task": "reach", "start": [0.0, 0.30], "goal": [0.0, 0.90], "duration": 2.0}
+    sim.inbox.append(far)
+    sim.advance(1e-3)
+    assert not sim.inbox
+    assert [(ins, "out of reach" in why) for _, ins, why in sim.refused_instructions] == [(far, True)]

@@ -60,7 +60,19 @@ class LinearAxesSim(NodeGroup):
         # Instructions from another process (hicdev/wire/participant_link.py): appended by the
         # link's thread, applied here at the start of the next cycle, before the participant steps.
         self.inbox: deque = deque()
+        self.refused_instructions: list[tuple[float, dict, str]] = []  # (t, instruction, reason)
         super().__init__([*self.drives, self.jr3], period=self._period)
+
+    def _apply(self, participant, instruction: dict) -> None:
+        """An instruction from the link; one the participant cannot follow is kept, not raised.
+
+        The link acknowledged it after the static checks; a person told to do what
+        they cannot (a goal out of reach, say) does not do it, and the rig goes on.
+        """
+        try:
+            participant.instruct(instruction)
+        except ValueError as exc:
+            self.refused_instructions.append((self.t, instruction, str(exc)))
 
     def _period(self) -> float:
         return self.drives[0].cycle_period_s
@@ -83,7 +95,7 @@ class LinearAxesSim(NodeGroup):
         if self.inbox:  # one truth test per cycle when nobody speaks
             inbox = self.inbox
             while inbox:
-                p.instruct(inbox.popleft())
+                self._apply(p, inbox.popleft())
         f = p.step(self.t, dt, pos, vel)
         if self.rigid_grip:
             # The arm moves with the handle: its endpoint inertia rides on the carts
