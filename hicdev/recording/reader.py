@@ -678,6 +678,19 @@ class _Decompressors:
         self._zstd = zstandard.ZstdDecompressor()
 
 
+
+def _record_header(buf, pos: int, end: int, log: _Log, where: str) -> tuple[int, int, int, int] | None:
+    """(opcode, length, body, stop) of the record at ``pos``, or None when it is cut off (logged)."""
+    if pos + 9 > end:
+        log.add(f"{where}: record header cut off at offset {pos}")
+        return None
+    op, length = _REC.unpack_from(buf, pos)
+    body, stop = pos + 9, pos + 9 + length
+    if stop > end:
+        log.add(f"{where}: record 0x{op:02x} at offset {pos} is cut off ({end - body} of {length} bytes present)")
+        return None
+    return op, length, body, stop
+
 def _scan_top(buf: Any, size: int, sink: _ScanSink, log: _LaterLog, where: str) -> tuple[list[_Chunk], str]:
     """The walk of :func:`_walk_records` at the top level, chunks only located (decoded later)."""
     chunks: list[_Chunk] = []
@@ -687,16 +700,11 @@ def _scan_top(buf: Any, size: int, sink: _ScanSink, log: _LaterLog, where: str) 
     state = "end"
     while pos < size:
         log.at = pos
-        if pos + 9 > size:
-            log.add(f"{where}: record header cut off at offset {pos}")
+        head = _record_header(buf, pos, size, log, where)
+        if head is None:
             state = "cut"
             break
-        op, length = _REC.unpack_from(buf, pos)
-        body, stop = pos + 9, pos + 9 + length
-        if stop > size:
-            log.add(f"{where}: record 0x{op:02x} at offset {pos} is cut off ({size - body} of {length} bytes present)")
-            state = "cut"
-            break
+        op, length, body, stop = head
         if op == OP_MESSAGE and length >= 22:
             if not loose:
                 chunks.append(_Chunk(pos, sink.known))
@@ -872,16 +880,11 @@ def _walk_chunk(records: bytes, sink: _ScanSink, known: frozenset[int], log: _Lo
             run.clear()
 
     while pos < end:
-        if pos + 9 > end:
-            log.add(f"{where}: record header cut off at offset {pos}")
+        head = _record_header(records, pos, end, log, where)
+        if head is None:
             state = "cut"
             break
-        op, length = _REC.unpack_from(records, pos)
-        body, stop = pos + 9, pos + 9 + length
-        if stop > end:
-            log.add(f"{where}: record 0x{op:02x} at offset {pos} is cut off ({end - body} of {length} bytes present)")
-            state = "cut"
-            break
+        op, length, body, stop = head
         if op == OP_MESSAGE and length >= 22:
             (cid,) = struct.unpack_from("<H", records, body)
             if cid in known:
