@@ -41,13 +41,10 @@ from .recordings import SessionData, arm_lengths_of
 T_EST_STATIC = 0.400
 T_EST_DYNAMIC = 0.115
 WINDOW = 20
-#: hicdev's admittance (controllers/admittance.py) adds M_handle x'' to the sensor force, so the
-#: force of the handle on the hand is u_pert - u_adm: the M_handle x'' term of eq. 4.12 is
-#: already inside u_adm and is not subtracted again (0); the thesis' admittance, fed the bare
-#: sensor force, needs it (1).
-ADMITTANCE_HANDLE_TERM = 0.0
 #: u_ext of the dynamic task: the force sensor, with the increments of the rendered admittance
-#: for the unperturbed force (fji.Interaction explains why not eq. 4.12 on its own)
+#: for the unperturbed force (fji.Interaction explains why not eq. 4.12 on its own). The hand
+#: feels M_adm x'' + D_adm x': hicdev's admittance (controllers/admittance.py) adds M_handle x''
+#: to the sensor force, so the handle's inertia is not rendered on top.
 DYNAMIC_FORCE_SOURCE = "sensor"
 #: Table 4.1 (simulation): averaged NRMSEs of FJI, %; Table 4.3 is quoted in docs/chapter4.md
 THESIS_NRMSE_FJI = {"dx": 1.33, "dv": 1.60, "da": 0.71, "du": 3.04}
@@ -98,9 +95,8 @@ def analyze_sessions(static: SessionData, dynamic: SessionData, *, arm_lengths: 
                          "(--arm-lengths L1 L2, metres)")
     adm = dynamic.admittance
     m_adm, d_adm = _diag(adm["mass"]), _diag(adm["damping"])
-    m_h = _diag(adm["handle_mass"]) * ADMITTANCE_HANDLE_TERM
     m_h_static = _diag(static.admittance["handle_mass"])
-    cutoffs, esd = session_cutoffs(dynamic.trials, m_h)
+    cutoffs, esd = session_cutoffs(dynamic.trials)  # jerks only
     true_pi = None
     if static.truth and "pi" in static.truth:
         true_pi = np.asarray(static.truth["pi"], dtype=float)
