@@ -4,9 +4,9 @@
 :func:`~hicdev.analysis.recordings.read_session`:
 
 1. the high-pass cut-offs from the jerk ESDs of the dynamic session (all trials);
-2. the static estimate of pi (T_est = 400 ms, all perturbed trials, one D_q, K_q per
-   posture; FJI with the static session's own cut-offs, GOM, ERD), u_ext from the force
-   sensor (admittance off);
+2. the static estimate of pi (T_est = 400 ms, one fit over all perturbed trials; FJI with
+   the static session's own cut-offs, GOM, ERD), u_ext from the force sensor (admittance
+   off);
 3. the dynamic estimate of D_q, K_q (T_est = 115 ms, windows of 20 perturbed trials moved
    trial by trial) with each method's pi, u_ext from the force sensor with the rendered
    admittance's increments for the unperturbed force (``DYNAMIC_FORCE_SOURCE``; eq. 4.12
@@ -32,8 +32,8 @@ import numpy as np
 from . import metrics
 from .fji import Interaction, JerkESD, as_arm, segment, trial_signals, variational_dynamics
 from .impedance import (
-    METHODS, DynamicResult, NormalEquations, StaticResult, analyze_dynamic, analyze_static, fit_grouped,
-    fit_impedance, report_dict, session_cutoffs,
+    METHODS, DynamicResult, NormalEquations, StaticResult, analyze_dynamic, analyze_static, fit_impedance,
+    report_dict, session_cutoffs,
 )
 from .plots import write_report_plots
 from .recordings import SessionData, arm_lengths_of
@@ -101,9 +101,9 @@ def analyze_sessions(static: SessionData, dynamic: SessionData, *, arm_lengths: 
     if static.truth and "pi" in static.truth:
         true_pi = np.asarray(static.truth["pi"], dtype=float)
     # The static task's own ESDs (held posture vs. perturbed stretch) place its FJI cut-off; one
-    # D, K per posture with a shared pi, because the arm's stiffness differs between postures.
+    # fit of pi, D, K over all 100 trials, as the thesis does (4.5.2).
     st = analyze_static(static.trials, arm, m_h_static, force_source="measured", force_lag_s=static.force_lag_s,
-                        T_est=T_EST_STATIC, methods=methods, impedance_per_group=True, true_pi=true_pi)
+                        T_est=T_EST_STATIC, methods=methods, true_pi=true_pi)
     n_p = len(dynamic.perturbed)
     dy = analyze_dynamic(dynamic.trials, st.pi_by_method(), arm, m_adm, d_adm, _diag(adm["handle_mass"]),
                          force_source=DYNAMIC_FORCE_SOURCE, force_lag_s=dynamic.force_lag_s, T_est=T_EST_DYNAMIC,
@@ -151,7 +151,7 @@ def _truth_fit(static: SessionData, dynamic: SessionData, arm, true_pi: np.ndarr
                               force_lag_s=static.force_lag_s)
         s_parts = [NormalEquations.from_variational(v)
                    for v in _true_variationals(static, s_inter, arm, T_EST_STATIC)]
-        pi = fit_grouped(s_parts, [t.group for t in static.perturbed]).pi
+        pi = fit_impedance(NormalEquations.total(s_parts)).pi
     return TruthFit(pi, d.mean(0), k.mean(0), nae_d, nae_k)
 
 
