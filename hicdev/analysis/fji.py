@@ -186,9 +186,9 @@ class Interaction:
 
     ``source="admittance"``: eq. (4.12) with eq. (3.40) (needs ``M_adm``, ``D_adm``);
     ``source="measured"``: u_ext = -u_int - M_handle x'' from the force sensor, the
-    unperturbed force held at its onset value (open loop, static task);
+    unperturbed force held at its value at the segment's start (open loop, static task);
     ``source="sensor"``: u_ext from the sensor as "measured", the unperturbed force its
-    onset value plus the increments of the rendered admittance M_adm x*'' + D_adm x*'
+    value at the start plus the increments of the rendered admittance M_adm x*'' + D_adm x*'
     (closed loop, dynamic task; needs ``M_adm``, ``D_adm``). This is what
     :func:`hicdev.analysis.report.analyze_sessions` uses for the dynamic task: a real loop
     renders the admittance a few ms behind the force (sensor filter, one cycle, the
@@ -235,17 +235,20 @@ class Interaction:
         return -u_int - handle
 
     def unperturbed_force(self, xd_star: np.ndarray, xdd_star: np.ndarray, u_int_segment: np.ndarray | None) -> np.ndarray:
-        """Estimated unperturbed u_ext* over a segment that starts at the onset."""
+        """Estimated unperturbed u_ext* over a segment that starts where the trials still coincide.
+
+        (The onset, or half an SG window before it: :func:`fji_unperturbed`.)
+        """
         if self.source == "admittance":
             return self.external_force(xd_star, xdd_star, None, None)
         if u_int_segment is None:
             raise ValueError(f"Interaction: source {self.source!r} needs the measured interaction force u_int")
         if self.source == "measured":
-            # Open loop there is no model of the hand's force: it is held at its onset value.
+            # Open loop there is no model of the hand's force: it is held at its start value.
             return -u_int_segment[:1] - xdd_star @ self.M_handle.T
-        at_onset = -u_int_segment[:1] - xdd_star[:1] @ self.M_handle.T
+        at_start = -u_int_segment[:1] - xdd_star[:1] @ self.M_handle.T
         rendered = xdd_star @ self.M_adm.T + xd_star @ self.D_adm.T
-        return at_onset - (rendered - rendered[:1])
+        return at_start - (rendered - rendered[:1])
 
     def aligned_force(self, t: np.ndarray, u_int: np.ndarray) -> np.ndarray:
         """The sensor force moved ``force_lag_s`` earlier, onto the positions' time base."""
