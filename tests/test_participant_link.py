@@ -31,6 +31,7 @@ from hicdev.session import Session
 from hicdev.wire.participant_link import LinkError, ParticipantLink
 from test_cross_process import (HICDEV, REPO, RUN_TIMEOUT, START_TIMEOUT, free_port, read, start, stop,
                                 wait_for_line, wait_for_port)
+from test_protocol_run import DYNAMIC_SHORT
 
 ARM_RIG = REPO / "rigs" / "linear-axes-arm.toml"
 ARM_CLIENT = REPO / "rigs" / "linear-axes-arm-client.toml"
@@ -38,35 +39,9 @@ SYNC = 0x080
 REACH = {"task": "reach", "start": [0.0, 0.45], "goal": [0.05, 0.50], "duration": 0.5}
 
 # The acceptance protocol: DYNAMIC_SHORT of tests/test_protocol_run.py with 2 trials, 1 perturbed.
-DYNAMIC_LINK = """
-[protocol]
-name = "dynamic_link"
-[task]
-kind = "dynamic"
-start = [0.0, 0.30]
-goal = [0.0, 0.55]
-blocks = 1
-trials_per_block = 2
-perturbed_per_block = 1
-movement_duration = 1.0
-beep_at = 1.0
-wait = [0.2, 0.3]
-movement_timeout = 2.0
-hold_at_goal = 0.1
-goal_tolerance = 0.01
-goal_speed = 0.05
-[perturbation]
-kind = "force"
-amplitude = 20.0
-T_rho1 = 0.070
-T_pert = 0.175
-onset_x2 = 0.40
-angles_deg = [60]
-[moves]
-speed = 0.3
-min_duration = 0.3
-settle = 0.1
-"""
+DYNAMIC_LINK = (DYNAMIC_SHORT.replace('name = "dynamic_short"', 'name = "dynamic_link"')
+                .replace("trials_per_block = 3", "trials_per_block = 2"))
+assert DYNAMIC_LINK.count("dynamic_link") == 1 and "trials_per_block = 2" in DYNAMIC_LINK
 
 
 def addr() -> str:

@@ -494,8 +494,8 @@ def fji_unperturbed(
     unperturbed trials part half a window before the onset, not at it; zero initial
     conditions hold there (:func:`sg_lead`).
     """
-    lead = min(lead, onset - signals.core.indices(signals.x.shape[0])[0])
     dxdd, dxd, dx = variational_from_highpass(signals, onset, n_samples, cutoff_hz, fs, lead, keep_lead=True)
+    lead = dx.shape[0] - n_samples  # as far as the trial proper allows
     # from t0 = onset - lead, where the filtered trials still coincide: the unperturbed
     # force is anchored to the measured one there, not at the onset
     meas = segment(signals, onset - lead, n_samples + lead)

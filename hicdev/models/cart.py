@@ -15,8 +15,7 @@ import math
 class CartAxis:
     """Mass ``mass`` (kg), viscous friction ``viscous`` (N s/m), motor force limit ``force_limit`` (N)."""
 
-    __slots__ = ("mass", "viscous", "force_limit", "position", "velocity", "motor_force", "added_mass",
-                 "_inv_mass")
+    __slots__ = ("mass", "viscous", "force_limit", "position", "velocity", "motor_force", "_inv_mass")
 
     def __init__(self, mass: float, viscous: float = 0.0, force_limit: float = math.inf,
                  position: float = 0.0, velocity: float = 0.0):
@@ -29,7 +28,6 @@ class CartAxis:
         self.mass = float(mass)
         self.viscous = float(viscous)
         self.force_limit = float(force_limit)
-        self.added_mass = 0.0  # kg moving with the cart, e.g. a rigidly held arm (set_added_mass)
         self._inv_mass = 1.0 / self.mass
         self.position = float(position)
         self.velocity = float(velocity)
@@ -37,7 +35,6 @@ class CartAxis:
 
     def set_added_mass(self, kg: float) -> None:
         """Mass that moves with the cart from now on (a rigidly attached arm's endpoint inertia)."""
-        self.added_mass = kg
         self._inv_mass = 1.0 / (self.mass + kg)
 
     def reset(self, position: float = 0.0, velocity: float = 0.0) -> None:

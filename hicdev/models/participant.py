@@ -25,10 +25,11 @@ from typing import Callable
 import numpy as np
 
 from hicdev.models import tasks
+from hicdev.models.arm import (ArmParams, desired_joint_trajectory, forward_kinematics, inverse_dynamics,
+                               inverse_kinematics, jacobian_dot_qdot, jacobian_np, mass_matrix_np, to_cartesian)
+from hicdev.models.arm import coriolis as arm_coriolis
 from hicdev.models.arm import jacobian as arm_jacobian
-from hicdev.models.arm import (ArmParams, desired_joint_trajectory, forward_kinematics,
-                               inverse_dynamics, inverse_kinematics, jacobian_np, mass_matrix_np,
-                               to_cartesian)
+from hicdev.models.arm import mass_matrix as arm_mass_matrix
 from hicdev.models.muscles import (DAMPING_RATIO, STIFFNESS_ACTIVATION_GAIN, MuscleNoise,
                                    MuscleParams, distribute_torque)
 
@@ -376,29 +377,21 @@ class ArmParticipant:
         -f = F_act - Lambda x'', Lambda = J^-T M J^-1 the endpoint inertia (kept in
         ``endpoint_inertia``) and F_act = J^-T (tau - C q') + Lambda J' q'.
         """
-        l1, l2 = self.arm.l1, self.arm.l2
-        p1, p2, p3 = self._bip
         q1, q2, dq1, dq2 = self._q
-        c1, s1 = math.cos(q1), math.sin(q1)
-        c12, s12 = math.cos(q1 + q2), math.sin(q1 + q2)
-        j11, j12 = -l1 * s1 - l2 * s12, -l2 * s12
-        j21, j22 = l1 * c1 + l2 * c12, l2 * c12
+        j11, j12, j21, j22 = arm_jacobian(self.arm, q1, q2)
         det_j = j11 * j22 - j12 * j21
         # J^-1 = [[i11, i12], [i21, i22]]
         i11, i12, i21, i22 = j22 / det_j, -j12 / det_j, -j21 / det_j, j11 / det_j
-        c2, s2 = math.cos(q2), math.sin(q2)
-        m11, m12, m22 = p1 + p2 + 2.0 * p3 * c2, p2 + p3 * c2, p2
-        hh = p3 * s2
-        n1 = tau1 + hh * (dq2 * dq1 + (dq1 + dq2) * dq2)  # tau - C q'
-        n2 = tau2 - hh * dq1 * dq1
+        m11, m12, m22 = arm_mass_matrix(self._bip, q2)
+        c11, c12, c21, _ = arm_coriolis(self._bip, q2, dq1, dq2)
+        n1 = tau1 - c11 * dq1 - c12 * dq2  # tau - C q'
+        n2 = tau2 - c21 * dq1
         # M J^-1 and Lambda = J^-T (M J^-1)
         a11, a12 = m11 * i11 + m12 * i21, m11 * i12 + m12 * i22
         a21, a22 = m12 * i11 + m22 * i21, m12 * i12 + m22 * i22
         lam11, lam12 = i11 * a11 + i21 * a21, i11 * a12 + i21 * a22
         lam22 = i12 * a12 + i22 * a22
-        w = dq1 + dq2  # J' q'
-        jd1 = -l1 * c1 * dq1 * dq1 - l2 * c12 * w * w
-        jd2 = -l1 * s1 * dq1 * dq1 - l2 * s12 * w * w
+        jd1, jd2 = jacobian_dot_qdot(self.arm, q1, q2, dq1, dq2)
         f1 = i11 * n1 + i21 * n2 + lam11 * jd1 + lam12 * jd2
         f2 = i12 * n1 + i22 * n2 + lam12 * jd1 + lam22 * jd2
         self.endpoint_inertia = (lam11, lam12, lam22)
