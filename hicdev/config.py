@@ -34,10 +34,20 @@ class AxisConfig(_Strict):
 
 class Jr3Config(_Strict):
     node_id: int = Field(1, ge=1, le=127)
-    firmware: Literal["new", "old"] = "new"
+    firmware: str = Field("new", description="the board firmware's record: the commit it matches (e.g. "
+                          "'e6a79d3', 'af94b3e', '2b087c7', '30b770e', 'fa5a9dd', '2a55c52') or 'new' "
+                          "(= e6a79d3, today's) / 'old' (= 2a55c52); see hicdev/specs/jr3.py")
     cutoff_hz: float = Field(125.0, ge=0, le=500, description="firmware low-pass; 0 = unfiltered")
     axis_map: tuple[int, int] = Field((0, 1), description="sensor force components along rig x1, x2")
     axis_sign: tuple[Literal[1, -1], Literal[1, -1]] = (1, 1)
+
+    @field_validator("firmware")
+    @classmethod
+    def _known_firmware(cls, v):
+        from hicdev.specs.jr3 import firmware_named
+
+        firmware_named(v)  # ValueError names the known records
+        return v
 
 
 class LimitsConfig(_Strict):

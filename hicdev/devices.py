@@ -31,6 +31,10 @@ class DeviceEvent:
     time: float
     data: dict = field(default_factory=dict)
     critical: bool = True  # a critical event makes the safety supervisor stop the rig
+    # How a critical event stops the rig: False (the default), every drive brakes on its quick-stop
+    # ramp and then disables, as limits and the E-stop do; True, disable voltage at once, for when a
+    # drive cannot be trusted to brake (its own fault) or cannot be reached (gone).
+    disable_now: bool = False
 
 
 EventSink = Callable[[DeviceEvent], None]

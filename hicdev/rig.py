@@ -109,7 +109,7 @@ class LinearAxesRig:
             j = config.jr3
             self.force = Jr3Sensor(self.port, j.node_id, "jr3",
                                    id_map=id_map_named(j.firmware),
-                                   cutoff_hz=j.cutoff_hz, events=self._event)
+                                   cutoff_hz=j.cutoff_hz, sync_period_s=config.period, events=self._event)
             if self.emulator is not None:
                 # Validation only: the unperturbed twins and true impedances of an emulated rig.
                 from hicdev.emulators.ground_truth import ground_truth_for
@@ -147,6 +147,8 @@ class LinearAxesRig:
             axis.enable()
 
     def interaction_force(self) -> tuple[float, float]:
+        if not self.force.tared:  # the board's filter is still settling after the start: no force yet
+            return (0.0, 0.0)
         w = self.force.values
         return (self._sign[0] * w[self._map[0]], self._sign[1] * w[self._map[1]])
 

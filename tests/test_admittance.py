@@ -19,9 +19,17 @@ def run_with_hand(hand, seconds, cfg=None, out=None):
         sess.make_loop(app)
         probe = Probe(sess)
         sess.loop.run(seconds)
+        probe.t_grip = sess.rig.emulator.sim.holding_since
     finally:
         sess.close()
     return sess, probe
+
+
+def since_grip(sess, probe):
+    """Times of the probe's rows from when the emulated hand took the handle (after the JR3 tare)."""
+    t_grip = probe.t_grip
+    assert t_grip is not None and 0.0 < t_grip < 0.05  # 10 time constants of the 125 Hz filter, and the tare
+    return np.array([r[0] for r in probe.rows]) - t_grip
 
 
 def test_velocity_follows_first_order_response_to_constant_force():
@@ -32,9 +40,9 @@ def test_velocity_follows_first_order_response_to_constant_force():
     cfg = rig_config(limits={"workspace": ((-2.0, 2.0), (-2.0, 2.0))})
     sess, probe = run_with_hand(PassiveHand(mass=0.0, push=(F, 0.0)), 3.0, cfg=cfg)
     assert not sess.safety.stopped
-    t = np.array([r[0] for r in probe.rows])
+    t = since_grip(sess, probe)
     v = np.array([r[2][0] for r in probe.rows])
-    expected = F / D * (1.0 - np.exp(-D * t / M))
+    expected = F / D * (1.0 - np.exp(-D * np.clip(t, 0.0, None) / M))
     rms = np.sqrt(np.mean((v - expected) ** 2)) / (F / D)
     assert rms < 0.02, f"RMS velocity error {100 * rms:.2f} % of F/D"
     # The other axis stays put: no force along x2.
@@ -46,7 +54,7 @@ def test_handle_inertia_is_compensated():
     """Without the eq. 4.12 term the rendered mass would be M + M_handle; the response shows M."""
     cfg = rig_config(admittance={"handle_mass": (2.0, 2.0)})
     sess, probe = run_with_hand(PassiveHand(mass=0.0, push=(10.0, 0.0)), 0.5, cfg=cfg)
-    t = np.array([r[0] for r in probe.rows])
+    t = since_grip(sess, probe)
     v = np.array([r[2][0] for r in probe.rows])
     # The emulated sensor reads hand force minus 2 kg x acceleration; compensated, v(0.25 s) is that of M = 5 kg.
     k = int(np.searchsorted(t, 0.25))

@@ -42,6 +42,8 @@ class Rig:
         kw = {"events": self.events.append, "ack_timeout": 2.0 * wire.slack}
         kw.update(sensor_kw or {})
         self.sensor = Jr3Sensor(self.port, **kw)
+        # Control time = SYNCs x period: what the emulated board's own clock does (the lockstep loop's time).
+        self.port.now = lambda: self.port.sync_count * PERIOD
         self.timeout = 2.0 * wire.slack
         if power:
             self.node.power_on()
@@ -51,6 +53,15 @@ class Rig:
         self.port.send(SYNC)
         assert self.port.wait_until(lambda: self.sensor.sample_pending, self.timeout), "no sample after SYNC"
         self.sensor.read()
+
+    def settle(self, max_cycles: int = 5000) -> int:
+        """Cycle until the driver has tared the settled filter, then one more; returns the cycles run."""
+        for k in range(max_cycles):
+            self.cycle()
+            if self.sensor.tared:
+                self.cycle()
+                return k + 2
+        raise AssertionError(f"no tare within {max_cycles} cycles")
 
     def cycle_without_sample(self) -> None:
         """One SYNC whose frames may be missing: a get-state ack (sent after them) is the barrier."""
@@ -72,6 +83,7 @@ def started_rig(wire, fs=FS, cutoff_hz=0.0, node_id=1, **node_kw):
     rig = Rig(wire, node_kw={"full_scales": fs, "node_id": node_id, **node_kw},
               sensor_kw={"cutoff_hz": cutoff_hz, "node_id": node_id})
     rig.sensor.start()
+    rig.settle()
     return rig
 
 
@@ -81,14 +93,21 @@ def test_start_sequence_is_acknowledged_and_reads_full_scales(wire):
     assert isinstance(rig.sensor, ForceSensor)
     assert rig.sensor.wait_for_boot(rig.timeout)
     rig.sensor.start()
-    assert [i for i, _ in rig.sent()] == [0x401, 0x481, 0x501, 0x381, 0x181, 0x301]
-    assert rig.sent()[4] == (0x181, (1250).to_bytes(2, "little"))
+    assert [i for i, _ in rig.sent()] == [0x401, 0x481, 0x501, 0x181]
+    assert rig.sent()[3] == (0x181, (1250).to_bytes(2, "little"))
     acks = rig.received(0x101)
-    assert len(acks) == 6 and all(a[0] == 0 for a in acks)
-    assert [len(a) for a in acks] == [1, 7, 7, 1, 1, 1]
+    assert len(acks) == 4 and all(a[0] == 0 for a in acks)
+    assert [len(a) for a in acks] == [1, 7, 7, 1]
     assert rig.sensor.full_scales == FS
     assert rig.node.mode == "sync" and rig.node.cutoff_hz == pytest.approx(12.5)
-    assert rig.sensor.started and not rig.events
+    assert rig.sensor.started and not rig.sensor.tared and not rig.events
+    # The tare waits for 10 filter time constants (a 12.5 Hz cutoff: 127.3 ms, 991 samples).
+    cycles = rig.settle()
+    zero_at = [k for k, (i, _) in enumerate(rig.sent()) if i == 0x301]
+    assert len(zero_at) == 1
+    syncs_before_zero = sum(1 for i, _ in rig.sent()[:zero_at[0]] if i == SYNC)
+    assert syncs_before_zero == math.ceil((10 / (2 * math.pi * 12.5) + T) / T / (PERIOD / T) - 1e-9)
+    assert cycles == syncs_before_zero + 2 and rig.sensor.tared and not rig.events
 
 
 def test_conversion_to_newtons_and_newton_metres(wire):
@@ -113,9 +132,10 @@ def test_filter_matches_first_order_step_response(wire):
     rig.node.applied_wrench = step
     alpha = T / (T + 1 / (2 * math.pi * cutoff))
     quantum = per_count(FS)
+    at_step = rig.node.samples
     for k in range(1, 41):
         rig.cycle()
-        ticks = math.floor(k * PERIOD / T)
+        ticks = rig.node.samples - at_step
         expected = [s * (1 - (1 - alpha) ** ticks) for s in step]
         got = rig.sensor.values
         for i in range(6):
@@ -127,8 +147,8 @@ def test_advance_equals_stepping_every_filter_tick():
     node = Jr3BoardNode()
     node.attach(lambda arb_id, data=b"": None)
     node.power_on()
-    node.handle(can.Message(arbitration_id=0x381, data=spec.CUTOFF.pack(3500), is_extended_id=False))
-    assert node.cutoff_hz == pytest.approx(35.0)
+    node.handle(can.Message(arbitration_id=0x181, data=spec.CUTOFF.pack(3500), is_extended_id=False))
+    assert node.cutoff_hz == pytest.approx(35.0) and node.mode == "sync"
     alpha = spec.filter_alpha(35.0)
     ref = [0.0] * 6
     ref_time = 0.0  # time of the last reference tick
@@ -217,14 +237,16 @@ def test_lost_moments_frame_makes_the_sample_not_fresh(wire):
 def test_frame_counter_wraps_without_a_gap(wire):
     node = Jr3BoardNode()
     node.attach(lambda arb_id, data=b"": None)
-    node._counter = 0xFFFF
+    node._samples = 0xFFFF
     node.power_on()
     assert node.counter == 0  # power-on restarts the counter
-    rig = started_rig(wire)
-    rig.node._counter = 0xFFFE  # jump the board's counter close to the wrap before streaming
+    rig = Rig(wire, node_kw={"full_scales": FS}, sensor_kw={"cutoff_hz": 0.0})
+    rig.sensor.start(tare=False)
+    rig.node._samples = 0xFFF0  # as if the board had streamed 8.4 s before this driver's first frame
     for _ in range(4):
         rig.cycle()
-    assert rig.sensor.frame_counter == 1 and not rig.kinds("frame_gap")
+    assert rig.sensor.frame_counter == rig.node.samples & 0xFFFF
+    assert rig.sensor.frame_counter < 0x20 and not rig.kinds("frame_gap")
 
 
 def test_missing_ack_raises_naming_the_command(wire):
@@ -272,21 +294,31 @@ def test_malformed_frames_are_ignored_and_counted(wire):
 
 
 def test_crafted_counters_across_the_wrap(wire):
-    """A crafted board (a plain port) checks the driver's counter arithmetic at 65535 -> 0."""
-    rig = started_rig(wire)
+    """A crafted board (a plain port, no emulator) checks the driver's counter arithmetic.
+
+    Literal values of the firmware's arithmetic (Jr3Controller.cpp, 30b770e and later): one sample
+    every 128.5 us, so at a 1 kHz SYNC the counter advances by 1000 / 128.5 = 7.78: by 7 or 8.
+    """
+    rig = Rig(wire, power=False, sensor_kw={"cutoff_hz": 0.0})
+    rig.sensor.full_scales, rig.sensor._k = FS, tuple(per_count(FS))
+    rig.sensor._begin_stream(0.0)
     board = rig.wire.port()
 
-    def sample(counter):
+    def sync_and_sample(counter, syncs=1):
+        for _ in range(syncs):
+            rig.port.send(SYNC)
         board.send(0x601, spec.SAMPLE.pack(1, 2, 3, counter))
         board.send(0x681, spec.SAMPLE.pack(4, 5, 6, counter))
         assert rig.port.wait_until(lambda: rig.sensor.frame_counter == counter, rig.timeout)
 
-    sample(0xFFFF)
-    sample(0)
+    for counter in (65521, 65528, 0, 8, 15, 23):  # +7, +8 (across the wrap), +8, +7, +8
+        sync_and_sample(counter)
     assert not rig.kinds("frame_gap")
-    sample(2)
+    sync_and_sample(39, syncs=2)  # one SYNC's frames lost on the bus: +16 samples over 2 periods
     (gap,) = rig.kinds("frame_gap")
-    assert gap.data["missing"] == 1
+    assert gap.data["missing"] == 1 and not gap.critical
+    sync_and_sample(101, syncs=8)  # 7 frames lost: 62 samples = 7.97 periods
+    assert rig.kinds("frame_gap")[-1].data["missing"] == 7 and rig.kinds("frame_gap")[-1].critical
 
 
 # -- old firmware -----------------------------------------------------------
@@ -297,15 +329,19 @@ def test_old_firmware_id_map_end_to_end(wire):
     rig.sensor.start()
     assert rig.sensor.full_scales == FS
     ids = [i for i, _ in rig.sent()]
-    assert ids == [0x401, 0x481, 0x401, 0x201, 0x381]  # ping = set filter; start sync at 0x200
-    assert rig.sent()[3][1] == (100).to_bytes(2, "little")  # 10 Hz in 0.1 Hz
+    assert ids == [0x401, 0x481, 0x201]  # ping = set filter; start sync at 0x200
+    assert rig.sent()[2][1] == (100).to_bytes(2, "little")  # 10 Hz in 0.1 Hz
     assert rig.node.cutoff_hz == pytest.approx(10.0)
+    # This firmware counts frames sent (the full-scale reply was frame 0): the tare comes after
+    # 10 time constants of 10 Hz in frames of 1 ms, 160 frames.
+    assert rig.settle() == 162
     rig.node.applied_wrench = [5.0, 0, 0, 0, 0, -2.0]
     for _ in range(200):  # 200 ms >> the 16 ms time constant of 10 Hz
         rig.cycle()
     assert rig.sensor.values[0] == pytest.approx(5.0, abs=FS[0] / 16384)
     assert rig.sensor.values[5] == pytest.approx(-2.0, abs=FS[5] / 163840)
-    assert len(rig.received(0x581)) >= 200 and len(rig.received(0x181)) == 5  # forces, acks
+    assert rig.sensor.frame_counter == 1 + 362 - 1  # the full-scale frame, then one per SYNC
+    assert len(rig.received(0x581)) == 363 and len(rig.received(0x181)) == 4  # forces, acks
     assert not rig.events
 
 
@@ -319,7 +355,7 @@ def test_id_maps_validate():
     with pytest.raises(ValueError, match="cutoff 700"):
         NEW.cutoff_to_raw(700)
     assert OLD.cutoff_to_raw(700) == 7000
-    with pytest.raises(ValueError, match="known maps"):
+    with pytest.raises(ValueError, match="known firmwares"):
         spec.id_map_named("newest")
 
 
@@ -394,6 +430,7 @@ def test_encodings_equal_the_dbc(wire):
     assert acks[1] == ack.encode({"State": 0, "FullScale1": 150, "FullScale2": 160, "FullScale3": 450})
     assert acks[2] == ack.encode({"State": 0, "FullScale1": 100, "FullScale2": 110, "FullScale3": 130})
     s.set_filter(0.0)  # unfiltered, so the counts are known exactly after one cycle
+    rig.cycle()  # the zero takes the (unloaded) filter at this sample
     rig.node.applied_wrench = [10.0, -20.0, 0.0, 1.0, 0.0, -0.5]
     rig.cycle()
     counter = rig.sensor.frame_counter

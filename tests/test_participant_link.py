@@ -65,6 +65,7 @@ def served_arm():
 
 
 def run_cycles(sim, n: int) -> list[tuple[float, float, float, float]]:
+    sim.holding = True  # no controller tares the JR3 here: the hand is on the handle from the start
     rows = []
     for _ in range(n):
         sim.on_sync()

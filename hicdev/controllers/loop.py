@@ -24,6 +24,8 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from hicdev.devices import Axis
+
 
 
 class CyclePort(Protocol):
@@ -209,8 +211,11 @@ class ControlLoop:
             self.stats.late_answers += 1
             self._missed += 1
             if self._missed >= self.max_missed and not safety.stopped:
-                missing = [d.name for d in self.devices if not d.fresh]
-                safety.trigger(self.t, "no_answer", f"no answer for {self._missed} cycles from {', '.join(missing)}")
+                missing = [d for d in self.devices if not d.fresh]
+                # A drive that does not answer may be gone: disable at once; a silent sensor: brake.
+                gone = any(isinstance(d, Axis) for d in missing)
+                safety.trigger(self.t, "no_answer", f"no answer for {self._missed} cycles from "
+                               f"{', '.join(d.name for d in missing)}", disable_now=gone)
         else:
             self._missed = 0
         app = self.app

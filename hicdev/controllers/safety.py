@@ -2,14 +2,17 @@
 
 Causes of a stop: a workspace breach, an over-force or over-speed, an E-stop
 (key, signal or API call, any thread), and every critical device event
-(heartbeat loss, drive fault or EMCY, JR3 saturation or a missing acknowledge,
-a cycle with no answer). A stop sends quick stop to every axis in the same
-cycle (the drives apply the controlword on receipt): each drive brakes its
-cart on the quick-stop ramp and then disables itself, so nothing coasts into
-an end stop. A device fault disables at once instead (that drive cannot be
-trusted to brake). While stopped, every cycle checks the axes: one still
-OPERATION ENABLED (the stop frame was lost) is sent the stop again, and one
-not disabled within ``ramp_timeout`` is disabled outright.
+(heartbeat loss, drive fault or EMCY, JR3 saturation, a frame gap or a
+missing acknowledge, a cycle with no answer). A stop sends quick stop to
+every axis in the same cycle (the drives apply the controlword on receipt):
+each drive brakes its cart on the quick-stop ramp and then disables itself,
+so nothing coasts into an end stop with a hand on the handle. Only a drive's
+own fault, or a drive that is gone (heartbeat lost, rebooted, out of NMT
+operational, silent on SYNC), disables at once instead: that drive cannot be
+trusted to brake, or cannot be reached to. The event says which
+(``DeviceEvent.disable_now``). While stopped, every cycle checks the axes:
+one still OPERATION ENABLED (the stop frame was lost) is sent the stop again,
+and one not disabled within ``ramp_timeout`` is disabled outright.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ class Stop:
     time: float
     cause: str      # "workspace", "force", "velocity", "estop", "device", "no_answer"
     message: str
+    reaction: str = "quick_stop"  # "quick_stop" (ramp, then disable) or "disable" (at once)
 
 
 class SafetySupervisor:
@@ -37,7 +41,7 @@ class SafetySupervisor:
         self.max_velocity = max_velocity
         self.on_event = on_event or (lambda t, kind, fields: None)
         self.stop: Stop | None = None
-        self._pending: list[tuple[str, str]] = []
+        self._pending: list[tuple[str, str, bool]] = []
         self._lock = threading.Lock()
         self.warnings: list[DeviceEvent] = []
         self.ramp_timeout = ramp_timeout  # s for a quick-stop ramp to end in switch on disabled
@@ -52,7 +56,7 @@ class SafetySupervisor:
     def estop(self, reason: str = "E-stop") -> None:
         """Request a stop; safe from signal handlers and other threads, acted on at once if idle."""
         with self._lock:
-            self._pending.append(("estop", reason))
+            self._pending.append(("estop", reason, False))
 
     def device_event(self, ev: DeviceEvent) -> None:
         """Sink for driver events: critical ones stop the rig, the rest are recorded."""
@@ -60,7 +64,7 @@ class SafetySupervisor:
                                                     "critical": ev.critical, **ev.data})
         if ev.critical:
             with self._lock:
-                self._pending.append(("device", f"{ev.device}: {ev.kind}: {ev.message}"))
+                self._pending.append(("device", f"{ev.device}: {ev.kind}: {ev.message}", ev.disable_now))
         else:
             self.warnings.append(ev)
 
@@ -71,8 +75,13 @@ class SafetySupervisor:
             with self._lock:
                 pending, self._pending = self._pending, []
             if self.stop is None:
-                cause, msg = pending[0]
-                self.trigger(t, cause, msg)
+                cause, msg, disable_now = pending[0]
+                self.trigger(t, cause, msg, disable_now=disable_now)
+            elif any(p[2] for p in pending) and not self._disabled_hard:
+                # A drive faulted or vanished while the others ramp: nobody waits for it to brake.
+                self.on_event(t, "safety.disable_after_fault", {"message": next(p[1] for p in pending if p[2])})
+                self._stop_axes(t, self.axes, disable_now=True)
+                self._disabled_hard = True
         if self.stop is not None:
             self._follow_up(t)
             return True
@@ -90,13 +99,15 @@ class SafetySupervisor:
                 return True
         return False
 
-    def trigger(self, t: float, cause: str, message: str) -> None:
-        """Stop every axis now (quick stop; disable at once for a device fault); the first cause is kept."""
+    def trigger(self, t: float, cause: str, message: str, disable_now: bool = False) -> None:
+        """Stop every axis now: quick stop on the ramp, or disable at once; the first cause is kept."""
         if self.stop is None:
-            self.stop = Stop(t, cause, message)
-            self.on_event(t, "safety.stop", {"cause": cause, "message": message})
+            reaction = "disable" if disable_now else "quick_stop"
+            self.stop = Stop(t, cause, message, reaction)
+            self.on_event(t, "safety.stop", {"cause": cause, "message": message, "reaction": reaction})
             self._resend_at = t
-        self._stop_axes(t, self.axes, disable_now=cause == "device")
+            self._disabled_hard = disable_now
+        self._stop_axes(t, self.axes, disable_now=disable_now)
 
     def _stop_axes(self, t: float, axes, disable_now: bool) -> None:
         for axis in axes:

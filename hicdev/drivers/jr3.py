@@ -1,9 +1,22 @@
 """JR3 force/torque sensor over CAN through the UC3M mbed board: a :class:`ForceSensor`.
 
-Wire definitions are in :mod:`hicdev.specs.jr3`. Every command is checked
-against its acknowledge: none within ``ack_timeout`` raises :class:`DeviceError`
-naming the command (and reports a critical ``ack_missing`` event); an
-acknowledge with state "not initialised" raises with that meaning.
+Wire definitions are in :mod:`hicdev.specs.jr3`: one record per firmware commit
+(ID map, cutoff unit, full-scale replies, what the frame counter counts); the
+rig file names the record. Every command is checked against its acknowledge:
+none within ``ack_timeout`` raises :class:`DeviceError` naming the command (and
+reports a critical ``ack_missing`` event); an acknowledge with state "not
+initialised" raises with that meaning.
+
+Start (:meth:`start`): state check, full scales, start synchronous mode. The
+firmware clears its filter when the sensor thread starts, so the reading rises
+from 0 to the load with the filter's time constant; the driver tares (zero
+offsets) only once the filter has settled: after
+:func:`hicdev.specs.jr3.settle_time_s` (10 time constants of the cutoff, a
+remainder below one count of a full-scale load), counted in sensor samples by
+the board's own counter (or in frames times ``sync_period_s`` on firmware that
+counts frames). The tare is sent from :meth:`read` in the cycle the filter is
+settled, without waiting for its acknowledge in that cycle; until it is
+acknowledged :attr:`tared` is False.
 
 Cyclic use (synchronous mode, after each SYNC): ``port.poll()`` delivers the
 forces and moments frames to this driver, then :meth:`read` converts the
@@ -11,10 +24,19 @@ latest pair. A pair is fresh only if both frames arrived since the last read
 with the same frame counter. Events (through ``events``):
 
 - ``saturation`` (critical), once per onset: a count at +-16384;
-- ``frame_gap``: the forces frame counter skipped samples; critical when more
-  than ``max_missing_frames`` consecutive samples are missing (default 5:
-  5 ms of a 1 kHz loop without force, beyond what an admittance loop should
-  bridge by holding the last value);
+- ``frame_gap``: frames missing. The counter advance is converted to frame
+  periods: samples x 128.5 us / the measured SYNC interval (the controller's
+  SYNC times, from the port), rounded; more than one period means frames were
+  lost on the bus. Rounding tolerates an answer that comes up to half a period
+  early or late (the real firmware polls for SYNC every 1 ms, so at 1 kHz one
+  late answer can read as one missing frame: not critical). Critical when more
+  than ``max_missing_frames`` consecutive frames are missing (default 5: 5 ms
+  of a 1 kHz loop without force, beyond what an admittance loop should bridge
+  by holding the last value);
+- ``stalled`` (critical): the sample counter stood still for more than
+  ``max_missing_frames`` frames while the board kept answering: the sensor
+  delivers no samples (a "frames" firmware cannot tell);
+- ``ack_missing`` (critical): also for the tare sent from :meth:`read`;
 - ``malformed_frame`` (not critical): a frame of a wrong length on one of this
   board's IDs, ignored and counted in :attr:`malformed_frames`; reported for
   the 1st, 2nd, 4th, 8th... so a babbling node cannot flood the events;
@@ -53,6 +75,7 @@ class Jr3Sensor:
         events: Callable[[DeviceEvent], None] | None = None,
         max_missing_frames: int = 5,
         reset_timeout: float = 5.0,
+        sync_period_s: float = 1e-3,
     ):
         self.port = port
         self.node_id = spec.check_node(node_id)
@@ -66,6 +89,11 @@ class Jr3Sensor:
         self.reset_timeout = reset_timeout
         self.events = events
         self.max_missing_frames = max_missing_frames
+        if not sync_period_s > 0:
+            raise ValueError(f"{name}: sync_period_s must be > 0 s")
+        self.sync_period_s = float(sync_period_s)   # the nominal SYNC period (frames firmware, no SYNC seen)
+        self._t_sample = id_map.sample_period_s
+        self._counts_samples = id_map.counter == "samples"
         self.full_scales: tuple[int, ...] | None = None
         self._k = (0.0,) * 6  # N or N m per count, set from the full scales
         self._ack_id = id_map.ack + node_id
@@ -84,6 +112,17 @@ class Jr3Sensor:
         self._f_raw = self._m_raw = (0, 0, 0, 0)
         self._f_new = self._m_new = False
         self._last_counter: int | None = None
+        self._last_sync = (0, 0.0)      # (port SYNC count, its time) when the last forces frame came
+        self._stale_frames = 0          # frames in a row whose sample counter did not advance
+        self._stalled = False
+        self._async_period: float | None = None
+        self.tared = False
+        self._tare_pending = False
+        self._tare_after = 0.0          # samples (or frames) of the stream before the tare
+        self._tare_sent: int | None = None  # ack sequence number when the tare went out
+        self._tare_wait = 0             # cycles waited for the tare's acknowledge
+        self._stream_frames = 0
+        self._stream_samples = 0
         self._values = (0.0,) * 6
         self._wrench: np.ndarray | None = None
         self._fresh = False
@@ -102,17 +141,34 @@ class Jr3Sensor:
         """True once this board's boot-up frame has been seen (waits up to ``timeout`` s)."""
         return self.port.wait_until(lambda: self.boot_ups > 0, timeout)
 
-    def start(self) -> None:
-        """State check, full scales, filter, synchronous mode, zero offsets; every step acknowledged."""
+    def start(self, tare: bool = True) -> None:
+        """State check, full scales, synchronous mode; every step acknowledged.
+
+        With ``tare``, :meth:`read` zeroes the offsets once the filter has settled.
+        """
         self.ping()
         self.read_full_scales()
-        self.set_filter(self.cutoff_hz)
         self.start_sync(self.cutoff_hz)
-        self.zero()
+        if tare:
+            self.tare_when_settled()
+
+    def tare_when_settled(self) -> None:
+        """Zero the offsets from :meth:`read` once the filter has settled since the stream started."""
+        settle = spec.settle_time_s(self.cutoff_hz, sample_period_s=self._t_sample)
+        self._tare_after = settle / (self._t_sample if self._counts_samples else self.sync_period_s)
+        self._tare_pending = True
+        self._tare_sent = None
+        self.tared = False
 
     def stop(self) -> None:
         self._command("stop")
+        self._end_stream()
+
+    def _end_stream(self) -> None:
         self.started = False
+        self.tared = False
+        self._tare_pending = False
+        self._tare_sent = None
 
     def close(self) -> None:
         """Stop listening on the port (the board keeps its mode)."""
@@ -164,20 +220,34 @@ class Jr3Sensor:
         payload = spec.encode_start_async(cutoff_hz, round(period_s * 1e6), self.id_map)
         self._require_full_scales("start asynchronous mode")
         self._command("start_async", payload)
-        self._begin_stream(float(cutoff_hz))
+        self._begin_stream(float(cutoff_hz), async_period=round(period_s * 1e6) * 1e-6)
 
     def zero(self) -> None:
-        """Make the current reading the zero of every axis."""
+        """Make the current reading the zero of every axis (the board takes it at its next sample).
+
+        The caller makes sure the filter has settled (see :meth:`tare_when_settled`).
+        """
         self._command("zero_offsets")
+        self.tared = True
+        self._tare_pending = False
 
     def reset(self) -> None:
-        """Re-initialise the board from the sensor (seconds on a real board: ``reset_timeout``)."""
+        """Re-initialise the board from the sensor (seconds on a real board: ``reset_timeout``).
+
+        The firmware stops streaming on a reset: the sensor counts as stopped.
+        """
+        self._end_stream()
         self._command("reset", timeout=self.reset_timeout)
 
-    def _begin_stream(self, cutoff_hz: float) -> None:
+    def _begin_stream(self, cutoff_hz: float, async_period: float | None = None) -> None:
         self.cutoff_hz = cutoff_hz
         self._last_counter = None  # the next frame sets the baseline for gap detection
         self._f_new = self._m_new = False
+        self._stale_frames = 0
+        self._stalled = False
+        self._stream_frames = 0
+        self._stream_samples = 0
+        self._async_period = async_period
         self.started = True
 
     def _require_full_scales(self, what: str) -> None:
@@ -250,9 +320,15 @@ class Jr3Sensor:
         raw = _unpack_sample(data)
         counter = raw[3]
         last = self._last_counter
-        if last is not None and counter != (last + 1) & 0xFFFF:
-            self._gap(last, counter)
+        port = self.port
+        sync = (port.sync_count, port.last_sync_time)
+        if last is not None:
+            self._check_counter(last, counter, sync)
+        elif self._counts_samples:
+            self._stream_samples = counter  # samples the board took since its sensor thread started
         self._last_counter = counter
+        self._last_sync = sync
+        self._stream_frames += 1
         self._f_raw = raw
         self._f_new = True
 
@@ -273,7 +349,7 @@ class Jr3Sensor:
             return
         self.boot_ups += 1
         if self.started:
-            self.started = False
+            self._end_stream()
             self._emit("state", f"{self.name}: JR3 board node {self.node_id} rebooted while streaming; its mode, "
                        "filter and offsets are lost", True, {"boot_ups": self.boot_ups})
 
@@ -290,6 +366,8 @@ class Jr3Sensor:
             self.mismatched_samples += 1
             self._fresh = False
             return
+        if self._tare_pending:
+            self._tare_step(f[3])
         k = self._k
         self._values = (f[0] * k[0], f[1] * k[1], f[2] * k[2], m[0] * k[3], m[1] * k[4], m[2] * k[5])
         self._wrench = None
@@ -335,6 +413,10 @@ class Jr3Sensor:
         return self._saturated
 
     @property
+    def stalled(self) -> bool:
+        return self._stalled
+
+    @property
     def frame_counter(self) -> int | None:
         """Frame counter of the last forces frame received (None before streaming)."""
         return self._last_counter
@@ -351,16 +433,67 @@ class Jr3Sensor:
         if self.events is not None:
             self.events(DeviceEvent(self.name, kind, message, self.port.now(), data, critical))
 
-    def _gap(self, last: int, counter: int) -> None:
-        missing = (counter - last - 1) & 0xFFFF
-        if missing >= 0x8000:  # a counter that went back: duplicate frame or restarted board
+    def _check_counter(self, last: int, counter: int, sync: tuple[int, float]) -> None:
+        """Frames missing since the last forces frame, judged from the counter and the SYNC times."""
+        d = (counter - last) & 0xFFFF
+        if d >= 0x8000:  # a counter that went back: duplicate frame or restarted board
             self._emit("frame_gap", f"{self.name}: frame counter went back from {last} to {counter}", False,
                        {"last": last, "counter": counter, "missing": 0})
             return
+        self._stream_samples += d
+        if not self._counts_samples:
+            missing = d - 1
+        else:
+            if d == 0:
+                self._stale(counter)
+                return
+            self._stale_frames = 0
+            self._stalled = False
+            if self._async_period is not None:
+                interval = self._async_period
+            else:
+                syncs = sync[0] - self._last_sync[0]
+                elapsed = sync[1] - self._last_sync[1]
+                interval = elapsed / syncs if syncs > 0 and elapsed > 0 else self.sync_period_s
+            missing = round(d * self._t_sample / interval) - 1 if interval > 0 else 0
+        if missing <= 0:
+            return
         self.frames_missing += missing
         critical = missing > self.max_missing_frames
-        self._emit("frame_gap", f"{self.name}: {missing} sample(s) missing between frame counters {last} and "
+        self._emit("frame_gap", f"{self.name}: {missing} frame(s) missing between frame counters {last} and "
                    f"{counter}", critical, {"last": last, "counter": counter, "missing": missing})
+
+    def _stale(self, counter: int) -> None:
+        self._stale_frames += 1
+        if self._stale_frames > self.max_missing_frames and not self._stalled:
+            self._stalled = True
+            self._emit("stalled", f"{self.name}: JR3 board node {self.node_id} answers with frame counter "
+                       f"{counter} unchanged for {self._stale_frames} frames: the sensor delivers no samples "
+                       "(sensor cable?)", True, {"counter": counter, "frames": self._stale_frames})
+
+    def _tare_step(self, counter: int) -> None:
+        """In :meth:`read`: send the tare once the filter has settled; then expect its acknowledge."""
+        if self._tare_sent is None:
+            taken = self._stream_samples if self._counts_samples else self._stream_frames
+            if taken >= self._tare_after:
+                self._tare_sent = self._ack_seq
+                self._tare_wait = 0
+                self.port.send(self.id_map.zero_offsets + self.node_id, b"")
+            return
+        if self._ack_seq != self._tare_sent:
+            self._tare_pending = False
+            self.tared = self._ack[0] == Jr3State.READY
+            if not self.tared:
+                self._emit("ack_missing", f"{self.name}: JR3 board node {self.node_id} acknowledged 'zero "
+                           "offsets' with state 'not initialised'", True, {"command": "zero_offsets"})
+            return
+        self._tare_wait += 1
+        if self._tare_wait * self.sync_period_s > self.ack_timeout:
+            self._tare_pending = False
+            arb_id = self.id_map.zero_offsets + self.node_id
+            self._emit("ack_missing", f"{self.name}: no acknowledge to 'zero offsets' (0x{arb_id:03X}) from JR3 "
+                       f"board node {self.node_id} within {self.ack_timeout:g} s", True,
+                       {"command": "zero_offsets", "id": arb_id})
 
     def _report_saturation(self, f: tuple, m: tuple) -> None:
         raw = f[:3] + m[:3]

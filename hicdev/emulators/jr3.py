@@ -1,20 +1,34 @@
 """Emulated JR3 force/torque sensor behind the UC3M mbed CAN board.
 
 The node answers the firmware's commands (shared definitions in
-:mod:`hicdev.specs.jr3`) and publishes what the sensor would measure of
-``applied_wrench``, which the rig sets before each ``advance()``:
+:mod:`hicdev.specs.jr3`, one record per firmware commit) and publishes what the
+sensor would measure of ``applied_wrench``, which the rig sets before each
+``advance()``. What it does follows the firmware (roboticslab-uc3m/jr3-mbed-firmware,
+Jr3Controller.cpp at c39c4a1, the ``jr3`` submodule of jr3-mbed-firmware-can@2184b65):
 
-    wrench -> first-order low-pass (the firmware's, every 128.5 us)
-           -> counts = wrench * 16384 / FS (moments: * 16384 * 10 / FS)
-           -> + measurement noise -> - offsets -> round, clip at +-16384
+- the sensor delivers a six-axis sample every 128.5 us while the sensor thread
+  runs (``doSensorWork``); each sample runs the first-order filter
+  ``filtered += alpha (wrench - filtered)`` and publishes ``filtered - offset``;
+- starting the sensor thread (start sync or async from stopped) clears the
+  filter and the offsets: the reading rises from 0 to the load with the
+  filter's time constant;
+- zero offsets: at the next sample, offset := the filtered value and that
+  sample publishes 0 (``calibrate``);
+- the frame counter in each forces/moments frame is the number of samples
+  since the sensor thread started (``frameCounter``, firmware 30b770e and
+  later), or on older firmware the number of data frames sent;
+- stop clears the published values and the sample counter (``stopSensorThread``);
+  reset re-initialises and leaves streaming stopped (``initialize``);
+- every command but get state and reset needs the READY state; otherwise it
+  does nothing and is acknowledged with state 1 (``CHECK_STATE``).
 
 Modelling choices (not firmware facts):
 
-- the board's filter runs from power-on and starts at the wrench applied then
-  (the real board has been acquiring for seconds before anyone talks to it);
-- zero offsets stores the current noise-free filtered reading as the offset,
-  subtracted after the filter;
+- the wrench is converted as counts = wrench * 16384 / FS (moments: * 16384 * 10 / FS),
+  rounded and clipped at +-16384 after the offsets;
 - noise is white, Gaussian, added to each published sample after the filter;
+- the board answers SYNC at once; the real firmware polls for SYNC in a loop
+  that sleeps 1 ms (main.cpp), so its answer can come up to about 1 ms later;
 - a board whose sensor is not connected (``sensor_connected=False``) stays
   "not initialised": it sends no boot-up, acknowledges with state 1 and
   never streams;
@@ -90,6 +104,8 @@ class Jr3BoardNode(SyncedNode):
         self.acks_muted = False
         self._drop_forces = 0
         self._drop_moments = 0
+        self._stalled = False
+        self._counts_samples = id_map.counter == "samples"
         self.commands_handled = 0
         self.last_command: Jr3Command | None = None
         self.powered = False
@@ -101,12 +117,21 @@ class Jr3BoardNode(SyncedNode):
         self._ready = False
         self._mode = _STOPPED
         self._set_cutoff(0.0)
-        self._filtered = [float(v) for v in self.applied_wrench]
-        self._offsets = [0.0] * 6
-        self._carry = 0.0
-        self._counter = 0
+        self._clear_sensor()
+        self._frames_sent = 0          # "frames" counters: a static in main.cpp, reset only by power
+        self._async_callback = False   # the firmware replaces (and first stops) an unset async callback
         self._async_period = 0.0
         self._next_due: float | None = None
+
+    def _clear_sensor(self) -> None:
+        """The sensor thread's local state at its start, and what stopSensorThread clears."""
+        self._filtered = [0.0] * 6
+        self._offsets = [0.0] * 6
+        self._zero_pending = False
+        self._zeroed_sample = False   # the sample that took the offsets publishes 0
+        self._tared = False           # offsets taken since the sensor thread started
+        self._carry = 0.0
+        self._samples = 0
 
     def power_on(self) -> None:
         """Boot: initialise from the sensor and, if that worked, send the boot-up frame."""
@@ -121,8 +146,18 @@ class Jr3BoardNode(SyncedNode):
         self._mode = _STOPPED
 
     def _initialise(self) -> None:
+        """``initialize``: stop both threads (clearing output and counter), then read the sensor."""
+        self._stop_sensor()
         self._state = Jr3State.READY if self.sensor_connected else Jr3State.NOT_INITIALISED
         self._ready = self._state == Jr3State.READY
+
+    def _start_sensor(self) -> None:
+        if self._mode == _STOPPED:
+            self._clear_sensor()
+
+    def _stop_sensor(self) -> None:
+        self._mode = _STOPPED
+        self._clear_sensor()
 
     # -- test hooks --------------------------------------------------------
     def drop_samples(self, count: int, frames: str = "both") -> None:
@@ -137,6 +172,14 @@ class Jr3BoardNode(SyncedNode):
             self._drop_forces += count
         if frames in ("both", "moments"):
             self._drop_moments += count
+
+    def stall_sensor(self, stalled: bool = True) -> None:
+        """TEST HOOK: the sensor's serial link stops delivering samples (cable pulled).
+
+        The sensor thread waits for data, so the filter and the counter stand
+        still while the board keeps answering SYNC with the last sample.
+        """
+        self._stalled = stalled
 
     # -- commands ----------------------------------------------------------
     def accepts(self, arb_id: int) -> bool:
@@ -158,47 +201,55 @@ class Jr3BoardNode(SyncedNode):
             self.send(self._ack_id, spec.encode_ack(self._state, full_scales))
 
     def _cmd_start_sync(self, cmd: Jr3Command) -> None:
-        self._set_cutoff(cmd.cutoff_hz)
-        if self._state == Jr3State.READY:
+        if self._ready:  # CHECK_STATE: stopAsyncThread, setFilter, startSensorThread
+            self._set_cutoff(cmd.cutoff_hz)
+            self._start_sensor()
             self._mode = _SYNC
         self._ack()
 
     def _cmd_start_async(self, cmd: Jr3Command) -> None:
-        self._set_cutoff(cmd.cutoff_hz)
-        self._async_period = cmd.period_us * 1e-6  # 0: a sample on every tick
-        self._next_due = None
-        if self._state == Jr3State.READY:
+        if self._ready:
+            if not self._async_callback:  # a new callback: stop() both threads first
+                self._stop_sensor()
+                self._async_callback = True
+            self._set_cutoff(cmd.cutoff_hz)
+            self._async_period = cmd.period_us * 1e-6  # 0: a sample on every tick
+            self._next_due = None
+            self._start_sensor()
             self._mode = _ASYNC
         self._ack()
 
     def _cmd_stop(self, cmd: Jr3Command) -> None:
-        self._mode = _STOPPED
+        if self._ready:
+            self._stop_sensor()
         self._ack()
 
     def _cmd_zero_offsets(self, cmd: Jr3Command) -> None:
-        k = self._counts_per_unit
-        self._offsets = [self._filtered[i] * k[i] for i in range(6)]
+        if self._ready:
+            self._zero_pending = True  # taken at the next sample
         self._ack()
 
     def _cmd_set_filter(self, cmd: Jr3Command) -> None:
-        self._set_cutoff(cmd.cutoff_hz)
+        if self._ready:
+            self._set_cutoff(cmd.cutoff_hz)
         self._ack()
 
     def _cmd_get_state(self, cmd: Jr3Command) -> None:
         self._ack()
 
     def _cmd_get_fs_forces(self, cmd: Jr3Command) -> None:
-        fs = self.full_scales
+        fs = self.full_scales if self._ready else (0,) * 6
         if self.id_map.full_scales_in_ack:
             self._ack(fs[:3])
             return
-        # One query for both (older firmware): the full scales in data frames, then the ack.
-        self.send(self._forces_id, spec.FULL_SCALE_SAMPLE.pack(fs[0], fs[1], fs[2], 0))
-        self.send(self._moments_id, spec.FULL_SCALE_SAMPLE.pack(fs[3], fs[4], fs[5], 0))
+        # One query for both (older firmware): the full scales in data frames (sendData), then the ack.
+        counter = self._next_counter()
+        self.send(self._forces_id, spec.FULL_SCALE_SAMPLE.pack(fs[0], fs[1], fs[2], counter))
+        self.send(self._moments_id, spec.FULL_SCALE_SAMPLE.pack(fs[3], fs[4], fs[5], counter))
         self._ack()
 
     def _cmd_get_fs_moments(self, cmd: Jr3Command) -> None:
-        self._ack(self.full_scales[3:])
+        self._ack(self.full_scales[3:] if self._ready else (0, 0, 0))
 
     def _cmd_reset(self, cmd: Jr3Command) -> None:
         self._initialise()
@@ -211,21 +262,37 @@ class Jr3BoardNode(SyncedNode):
 
     # -- physics and publishing (hot path) ---------------------------------
     def advance(self, dt: float) -> None:
-        """Run the firmware filter for the whole ticks in ``dt`` (the fraction carries over)."""
-        if not self.powered:
+        """Take the sensor samples (one every 128.5 us) that fall in ``dt``; the fraction carries over."""
+        if self._mode == _STOPPED or not self.powered or self._stalled:
             return
         total = self._carry + dt
         n = int(total / _TICK)
         self._carry = total - n * _TICK
         if n <= 0:
             return
+        self._samples += n
+        self._zeroed_sample = False
+        if self._zero_pending:  # calibrate(): the next sample's filtered value becomes the offset
+            self._filter(1)
+            k = self._counts_per_unit
+            self._offsets = [self._filtered[i] * k[i] for i in range(6)]
+            self._zero_pending = False
+            self._tared = True
+            n -= 1
+            if n == 0:
+                self._zeroed_sample = True
+                return
+        self._filter(n)
+
+    def _filter(self, n: int) -> None:
+        """``n`` samples of the firmware filter, in closed form: y += alpha (x - y), n times."""
         x = self.applied_wrench
         y = self._filtered
         if self._alpha >= 1.0:
             y[:] = x
             return
         d = self._decay.get(n)
-        if d is None:  # closed form of n steps of y += alpha * (x - y)
+        if d is None:
             if len(self._decay) >= _DECAY_CACHE_MAX:
                 self._decay.clear()
             d = self._decay[n] = (1.0 - self._alpha) ** n
@@ -274,12 +341,22 @@ class Jr3BoardNode(SyncedNode):
             return c
         return tuple(_FS if r > _FS else -_FS if r < -_FS else r for r in c)  # saturated
 
+    def _next_counter(self) -> int:
+        """The counter of the frame about to go out: samples so far, or frames sent (+1 per frame)."""
+        if self._counts_samples:
+            return self._samples & 0xFFFF
+        counter = self._frames_sent & 0xFFFF
+        self._frames_sent += 1
+        return counter
+
     def _publish(self) -> None:
         if not self._ready:
             return
-        c0, c1, c2, c3, c4, c5 = self._counts()
-        counter = self._counter
-        self._counter = (counter + 1) & 0xFFFF
+        if self._zeroed_sample or (self._samples == 0 and self._counts_samples):
+            c0 = c1 = c2 = c3 = c4 = c5 = 0  # no sample yet, or the one that took the offsets
+        else:
+            c0, c1, c2, c3, c4, c5 = self._counts()
+        counter = self._next_counter()
         if self._drop_forces:
             self._drop_forces -= 1
         else:
@@ -308,8 +385,18 @@ class Jr3BoardNode(SyncedNode):
 
     @property
     def counter(self) -> int:
-        """Frame counter of the next sample."""
-        return self._counter
+        """The frame counter the next data frame would carry (without counting it)."""
+        return (self._samples if self._counts_samples else self._frames_sent) & 0xFFFF
+
+    @property
+    def tared(self) -> bool:
+        """Offsets were taken (zero offsets) since the sensor thread started."""
+        return self._tared
+
+    @property
+    def samples(self) -> int:
+        """Sensor samples since the sensor thread started (not wrapped)."""
+        return self._samples
 
     @property
     def filtered(self) -> tuple[float, ...]:

@@ -57,6 +57,8 @@ class LinearAxesSim(NodeGroup):
         grip = getattr(self.participant, "grip", None)
         self.rigid_grip = bool(getattr(grip, "rigid", False))
         self._reset_done = False
+        self.holding = False  # the participant holds the handle once the JR3 has been tared
+        self.holding_since: float | None = None
         # Instructions from another process (hicdev/wire/participant_link.py): appended by the
         # link's thread, applied here at the start of the next cycle, before the participant steps.
         self.inbox: deque = deque()
@@ -73,6 +75,24 @@ class LinearAxesSim(NodeGroup):
             participant.instruct(instruction)
         except ValueError as exc:
             self.refused_instructions.append((self.t, instruction, str(exc)))
+
+    def _advance_hands_off(self, dt: float, participant) -> None:
+        """Before the JR3 is tared the participant keeps their hands off the handle (the lab's procedure:
+        tare unloaded, then take the handle); only the handle's own inertia loads the sensor."""
+        d1, d2 = self.drives
+        v0 = (d1.velocity, d2.velocity)
+        d1.external_force = d2.external_force = 0.0
+        d1.advance(dt)
+        d2.advance(dt)
+        a1, a2 = (d1.velocity - v0[0]) / dt, (d2.velocity - v0[1]) / dt
+        self.acceleration = (a1, a2)
+        self.hand_force = (0.0, 0.0)
+        if self.rigid_grip:  # the arm's own state follows the (held) handle all the same
+            participant.follow((d1.position, d2.position), (d1.velocity, d2.velocity), (a1, a2))
+        w = self.jr3.applied_wrench
+        w[self._map[0]] = -self._sign[0] * self.handle_mass[0] * a1
+        w[self._map[1]] = -self._sign[1] * self.handle_mass[1] * a2
+        self.jr3.advance(dt)
 
     def _period(self) -> float:
         return self.drives[0].cycle_period_s
@@ -97,6 +117,12 @@ class LinearAxesSim(NodeGroup):
             while inbox:
                 self._apply(p, inbox.popleft())
         f = p.step(self.t, dt, pos, vel)
+        if not self.holding:
+            if not self.jr3.tared:
+                self._advance_hands_off(dt, p)
+                return
+            self.holding = True
+            self.holding_since = self.t  # sim time at the start of the first cycle with the hand on
         if self.rigid_grip:
             # The arm moves with the handle: its endpoint inertia rides on the carts
             # (the cross term with the other axis' last acceleration) and its active

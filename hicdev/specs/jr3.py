@@ -18,6 +18,7 @@ Drivers and emulators both import this module; it imports neither.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 from dataclasses import dataclass
@@ -67,15 +68,26 @@ COMMAND_TITLES = {
 
 
 @dataclass(frozen=True)
-class Jr3IdMap:
-    """Function bases of one firmware generation (add the node ID to get a CAN ID).
+class Jr3Firmware:
+    """One firmware of the UC3M JR3 board, named by the commit it matches: its wire in one record.
 
-    ``get_state`` is None where the firmware has no such command;
-    ``get_fs_moments`` is None where one query (``get_fs_forces``) answers both,
-    in which case ``full_scales_in_ack`` is False: the board answers with a
-    forces and a moments frame carrying the full scales (uint16) in place of
-    measurements, then a 1-byte acknowledge. Build variants with
-    ``dataclasses.replace(OLD, stop=0x...)``; :meth:`validate` checks them.
+    The record holds what changed between the firmware's commits: the function
+    bases (add the node ID to get a CAN ID), the cutoff's unit, how the
+    full-scale queries are answered and what the frame counter counts.
+
+    - ``get_state`` is None where the firmware has no such command;
+      ``get_fs_moments`` is None where one query (``get_fs_forces``) answers
+      both, in which case ``full_scales_in_ack`` is False: the board answers
+      with a forces and a moments frame carrying the full scales (uint16) in
+      place of measurements, then a 1-byte acknowledge.
+    - ``counter`` = "samples": the counter in each forces/moments frame is the
+      board's count of six-axis sensor samples (one every ``sample_period_s``,
+      Jr3Controller.cpp ``doSensorWork``/``acquireInternal``), reset to 0 by a
+      stop; "frames": a count of the data frames sent (a static in main.cpp
+      ``sendData``, +1 per SYNC answered and per full-scale reply), never reset
+      but by a power cycle.
+
+    Build variants with ``dataclasses.replace(record, stop=0x...)``; :meth:`validate` checks them.
     """
 
     name: str
@@ -94,6 +106,9 @@ class Jr3IdMap:
     moments: int
     cutoff_unit_hz: float
     full_scales_in_ack: bool = True
+    counter: str = "samples"
+    sample_period_s: float = FILTER_TICK_S
+    source: str = ""
     note: str = ""
 
     def __post_init__(self) -> None:
@@ -105,19 +120,24 @@ class Jr3IdMap:
         for field, base in bases.items():
             if base is None:
                 if field not in ("get_state", "get_fs_moments"):
-                    raise ValueError(f"JR3 id map {self.name!r}: {field} needs a function base")
+                    raise ValueError(f"JR3 firmware {self.name!r}: {field} needs a function base")
                 continue
             if base & ~FUNCTION_MASK or not 0x100 <= base <= 0x780:
-                raise ValueError(f"JR3 id map {self.name!r}: {field} = 0x{base:03X} is not a function base "
+                raise ValueError(f"JR3 firmware {self.name!r}: {field} = 0x{base:03X} is not a function base "
                                  "(a multiple of 0x080 from 0x100 to 0x780; 0x080 is SYNC)")
             if base in used:
-                raise ValueError(f"JR3 id map {self.name!r}: {field} and {used[base]} share base 0x{base:03X}")
+                raise ValueError(f"JR3 firmware {self.name!r}: {field} and {used[base]} share base 0x{base:03X}")
             used[base] = field
         if self.get_fs_moments is None and self.full_scales_in_ack:
-            raise ValueError(f"JR3 id map {self.name!r}: with one full-scale query (get_fs_moments None) the full "
-                             "scales come in data frames: set full_scales_in_ack=False")
+            raise ValueError(f"JR3 firmware {self.name!r}: with one full-scale query (get_fs_moments None) the "
+                             "full scales come in data frames: set full_scales_in_ack=False")
         if not self.cutoff_unit_hz > 0:
-            raise ValueError(f"JR3 id map {self.name!r}: cutoff_unit_hz must be > 0, got {self.cutoff_unit_hz}")
+            raise ValueError(f"JR3 firmware {self.name!r}: cutoff_unit_hz must be > 0, got {self.cutoff_unit_hz}")
+        if self.counter not in ("samples", "frames"):
+            raise ValueError(f"JR3 firmware {self.name!r}: counter {self.counter!r} must be 'samples' (sensor "
+                             "samples, since 30b770e) or 'frames' (frames sent, before it)")
+        if not self.sample_period_s > 0:
+            raise ValueError(f"JR3 firmware {self.name!r}: sample_period_s must be > 0")
 
     # -- commands --------------------------------------------------------
     def command_bases(self) -> dict[int, str]:
@@ -131,45 +151,95 @@ class Jr3IdMap:
         if hz < 0 or not 0 <= raw <= 0xFFFF:
             top = 0xFFFF * self.cutoff_unit_hz
             raise ValueError(f"JR3 cutoff {cutoff_hz!r} Hz: must be 0 (unfiltered) to {top:g} Hz "
-                             f"(uint16 in {self.cutoff_unit_hz:g} Hz on firmware map {self.name!r})")
+                             f"(uint16 in {self.cutoff_unit_hz:g} Hz on firmware {self.name!r})")
         return raw
 
     def cutoff_from_raw(self, raw: int) -> float:
         return raw * self.cutoff_unit_hz
 
+    def samples_between(self, counter: int, last: int) -> int:
+        """Counter advance from ``last`` to ``counter`` (uint16, wrapping)."""
+        return (counter - last) & 0xFFFF
 
-NEW = Jr3IdMap(
-    name="new",
-    boot_up=0x700, ack=0x100, start_sync=0x180, start_async=0x200, stop=0x280,
-    zero_offsets=0x300, set_filter=0x380, get_state=0x400, get_fs_forces=0x480,
-    get_fs_moments=0x500, reset=0x580, forces=0x600, moments=0x680,
-    cutoff_unit_hz=0.01, full_scales_in_ack=True,
-    note="current firmware (jr3-mbed-firmware-can README and main.cpp)",
-)
 
-# Dec 2023 firmware. boot-up, ack, start sync, forces, moments and the 0.1 Hz
-# cutoff are from devices.md. The other bases and the one full-scale query
-# answered by data frames come from a README revision of
-# roboticslab-uc3m/jr3-mbed-firmware of that time, not from its main.cpp:
-# unconfirmed, so configurable through dataclasses.replace.
-OLD = Jr3IdMap(
-    name="old",
+Jr3IdMap = Jr3Firmware  # the earlier name: a firmware record is more than its ID map
+
+_REPO = "roboticslab-uc3m/jr3-mbed-firmware"
+
+# Records, oldest first; each matches its commit and the ones after it up to the next
+# record (main.cpp can_ops and Jr3Controller.cpp of the repository at that commit).
+FW_2A55C52 = Jr3Firmware(
+    name="2a55c52",
     boot_up=0x100, ack=0x180, start_sync=0x200, start_async=0x280, stop=0x300,
     zero_offsets=0x380, set_filter=0x400, get_state=None, get_fs_forces=0x480,
     get_fs_moments=None, reset=0x500, forces=0x580, moments=0x600,
-    cutoff_unit_hz=0.1, full_scales_in_ack=False,
-    note="Dec 2023 firmware; bases other than boot-up/ack/start sync/forces/moments unconfirmed",
+    cutoff_unit_hz=0.1, full_scales_in_ack=False, counter="frames",
+    source=f"{_REPO}@2a55c52 (2023-12-25) main.cpp, Jr3Controller.cpp",
+    note="first firmware with the full-scale query; cutoff in 0.1 Hz; counter of frames sent",
+)
+FW_FA5A9DD = dataclasses.replace(
+    FW_2A55C52, name="fa5a9dd", get_state=0x500, reset=0x580, forces=0x600, moments=0x680,
+    source=f"{_REPO}@fa5a9dd (2023-12-26) main.cpp",
+    note="adds get state at 0x500; reset, forces and moments move up",
+)
+FW_30B770E = dataclasses.replace(
+    FW_FA5A9DD, name="30b770e", counter="samples",
+    source=f"{_REPO}@30b770e (2023-12-27) Jr3Controller.cpp doSensorWork, acquireInternal",
+    note="the frame counter counts sensor samples (every 128.5 us) and a stop resets it",
+)
+FW_2B087C7 = dataclasses.replace(
+    FW_30B770E, name="2b087c7", cutoff_unit_hz=0.01,
+    source=f"{_REPO}@2b087c7 (2023-12-27) Jr3Controller.cpp setFilter",
+    note="cutoff in 0.01 Hz",
+)
+FW_AF94B3E = dataclasses.replace(
+    FW_2B087C7, name="af94b3e",
+    boot_up=0x700, ack=0x100, start_sync=0x180, start_async=0x200, stop=0x280, zero_offsets=0x300,
+    set_filter=0x380, get_fs_forces=0x400, get_state=0x480, reset=0x500, forces=0x580, moments=0x600,
+    source=f"{_REPO}@af94b3e (2023-12-28) main.cpp",
+    note="boot-up moves to 0x700 (as in CANopen), every other base down by 0x080",
+)
+FW_E6A79D3 = dataclasses.replace(
+    FW_AF94B3E, name="e6a79d3",
+    get_state=0x400, get_fs_forces=0x480, get_fs_moments=0x500, reset=0x580, forces=0x600, moments=0x680,
+    full_scales_in_ack=True,
+    source=(f"{_REPO}@e6a79d3 (2023-12-28) main.cpp; unchanged in roboticslab-uc3m/jr3-mbed-firmware-can"
+            "@2184b65 (main.cpp, jr3 submodule at c39c4a1)"),
+    note="current firmware: separate full-scale queries for forces and moments, answered in a 7-byte ack",
 )
 
-ID_MAPS = {"new": NEW, "old": OLD}
+FIRMWARES = {fw.name: fw for fw in (FW_2A55C52, FW_FA5A9DD, FW_30B770E, FW_2B087C7, FW_AF94B3E, FW_E6A79D3)}
+ALIASES = {"new": "e6a79d3", "current": "e6a79d3", "old": "2a55c52"}
+NEW = FW_E6A79D3
+OLD = FW_2A55C52
+ID_MAPS = FIRMWARES  # the earlier name
 
 
-def id_map_named(name: str) -> Jr3IdMap:
-    """The ID map of a firmware generation by name ("new" or "old"), for rig files."""
+def firmware_named(name: str) -> Jr3Firmware:
+    """A firmware record by the commit it matches ("e6a79d3"), or by alias ("new", "old"), for rig files."""
+    key = str(name).lower()
+    key = ALIASES.get(key, key)
     try:
-        return ID_MAPS[name.lower()]
-    except (KeyError, AttributeError):
-        raise ValueError(f"JR3 firmware id map {name!r}: known maps are {', '.join(ID_MAPS)}") from None
+        return FIRMWARES[key]
+    except KeyError:
+        names = ", ".join(list(FIRMWARES) + [f"{a} (= {c})" for a, c in ALIASES.items()])
+        raise ValueError(f"JR3 firmware {name!r}: known firmwares are {names}") from None
+
+
+id_map_named = firmware_named  # the earlier name
+
+
+def settle_time_s(cutoff_hz: float, time_constants: float = 10.0, sample_period_s: float = FILTER_TICK_S) -> float:
+    """How long after a start the firmware filter needs before a zero captures the load (s).
+
+    A start clears the filter, which then rises to the load as 1 - exp(-t / tau),
+    tau = 1 / (2 pi f_c). After ``time_constants`` = 10 the remainder is
+    exp(-10) = 4.5e-5 of the load, below one count of a full-scale load (1/16384
+    = 6.1e-5). An unfiltered board (f_c = 0) needs one sample.
+    """
+    if cutoff_hz <= 0:
+        return sample_period_s
+    return time_constants / (2.0 * math.pi * cutoff_hz) + sample_period_s
 
 
 def check_node(node_id: int) -> int:

@@ -37,6 +37,8 @@ class CanPort:
         self.taps: list[Tap] = []
         self._nowait = getattr(bus, "recv_nowait", None)
         self._early: collections.deque[can.Message] = collections.deque()  # tapped, not yet dispatched
+        self.sync_count = 0           # SYNC frames sent through this port
+        self.last_sync_time = 0.0     # control time of the last one (what a SYNC-answering node sampled)
 
     # -- subscriptions -------------------------------------------------
     def subscribe(self, arb_id: int | None, handler: Handler) -> None:
@@ -56,6 +58,9 @@ class CanPort:
         if not 0 <= arb_id <= 0x7FF or len(data) > 8:
             raise ValueError(f"not a standard CAN data frame: id 0x{arb_id:X}, {len(data)} bytes")
         msg = data_frame(arb_id, data)
+        if arb_id == SYNC_ID:
+            self.sync_count += 1
+            self.last_sync_time = self.now()
         if self.taps:
             if self._nowait is None:
                 self._tap_arrived()
