@@ -75,6 +75,10 @@ class Rig:
     def received(self, arb_id):
         return [d for i, d, rx in self.frames if rx and i == arb_id]
 
+    def alarms(self):
+        """Events other than the tare's acknowledgement."""
+        return [e for e in self.events if e.kind != "tared"]
+
     def kinds(self, kind):
         return [e for e in self.events if e.kind == kind]
 
@@ -100,14 +104,14 @@ def test_start_sequence_is_acknowledged_and_reads_full_scales(wire):
     assert [len(a) for a in acks] == [1, 7, 7, 1]
     assert rig.sensor.full_scales == FS
     assert rig.node.mode == "sync" and rig.node.cutoff_hz == pytest.approx(12.5)
-    assert rig.sensor.started and not rig.sensor.tared and not rig.events
+    assert rig.sensor.started and not rig.sensor.tared and not rig.alarms()
     # The tare waits for 10 filter time constants (a 12.5 Hz cutoff: 127.3 ms, 991 samples).
     cycles = rig.settle()
     zero_at = [k for k, (i, _) in enumerate(rig.sent()) if i == 0x301]
     assert len(zero_at) == 1
     syncs_before_zero = sum(1 for i, _ in rig.sent()[:zero_at[0]] if i == SYNC)
     assert syncs_before_zero == math.ceil((10 / (2 * math.pi * 12.5) + T) / T / (PERIOD / T) - 1e-9)
-    assert cycles == syncs_before_zero + 2 and rig.sensor.tared and not rig.events
+    assert cycles == syncs_before_zero + 2 and rig.sensor.tared and not rig.alarms()
 
 
 def test_conversion_to_newtons_and_newton_metres(wire):
@@ -342,7 +346,7 @@ def test_old_firmware_id_map_end_to_end(wire):
     assert rig.sensor.values[5] == pytest.approx(-2.0, abs=FS[5] / 163840)
     assert rig.sensor.frame_counter == 1 + 362 - 1  # the full-scale frame, then one per SYNC
     assert len(rig.received(0x581)) == 363 and len(rig.received(0x181)) == 4  # forces, acks
-    assert not rig.events
+    assert not rig.alarms()
 
 
 def test_id_maps_validate():

@@ -203,7 +203,7 @@ def test_each_record_drives_driver_and_emulator_to_the_frames_of_its_commit(name
         port.send(0x080)
         assert port.wait_until(lambda: sensor.sample_pending, 2.0 * wire.slack)
         sensor.read()
-    assert sensor.tared and sensor.full_scales == FS and not events
+    assert sensor.tared and sensor.full_scales == FS and not [e for e in events if e.kind != 'tared']
     rx = {i for i, _, r in frames if r}
     tx = [(i, d) for i, d, r in frames if not r]
     assert {ids["boot_up"], ids["ack"], ids["forces"], ids["moments"]} <= rx

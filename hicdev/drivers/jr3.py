@@ -41,7 +41,8 @@ with the same frame counter. Events (through ``events``):
   board's IDs, ignored and counted in :attr:`malformed_frames`; reported for
   the 1st, 2nd, 4th, 8th... so a babbling node cannot flood the events;
 - ``state`` (critical): a boot-up while started (the board rebooted and lost
-  its mode, filter and offsets).
+  its mode, filter and offsets);
+- ``tared`` (not critical): the tare sent from :meth:`read` was acknowledged.
 """
 
 from __future__ import annotations
@@ -367,7 +368,7 @@ class Jr3Sensor:
             self._fresh = False
             return
         if self._tare_pending:
-            self._tare_step(f[3])
+            self._tare_step()
         k = self._k
         self._values = (f[0] * k[0], f[1] * k[1], f[2] * k[2], m[0] * k[3], m[1] * k[4], m[2] * k[5])
         self._wrench = None
@@ -471,7 +472,7 @@ class Jr3Sensor:
                        f"{counter} unchanged for {self._stale_frames} frames: the sensor delivers no samples "
                        "(sensor cable?)", True, {"counter": counter, "frames": self._stale_frames})
 
-    def _tare_step(self, counter: int) -> None:
+    def _tare_step(self) -> None:
         """In :meth:`read`: send the tare once the filter has settled; then expect its acknowledge."""
         if self._tare_sent is None:
             taken = self._stream_samples if self._counts_samples else self._stream_frames
@@ -483,7 +484,11 @@ class Jr3Sensor:
         if self._ack_seq != self._tare_sent:
             self._tare_pending = False
             self.tared = self._ack[0] == Jr3State.READY
-            if not self.tared:
+            if self.tared:
+                self._emit("tared", f"{self.name}: offsets zeroed after {self._stream_samples} sensor samples "
+                           f"({self._stream_frames} frames) of the {self.cutoff_hz:g} Hz filter", False,
+                           {"samples": self._stream_samples, "frames": self._stream_frames})
+            else:
                 self._emit("ack_missing", f"{self.name}: JR3 board node {self.node_id} acknowledged 'zero "
                            "offsets' with state 'not initialised'", True, {"command": "zero_offsets"})
             return
