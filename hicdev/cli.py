@@ -276,6 +276,19 @@ def model_arm(as_json: bool) -> None:
         click.echo(json.dumps(gt, indent=2))
 
 
+@model.command("wrist-fit")
+@click.option("--out", default=None, help="where to store the fit [default: hicdev/data/wrist_fit.json]")
+@click.option("--seed", default=None, type=int, help="seed of the 50 solo trials [default: the stored fit's]")
+def model_wrist_fit(out: str | None, seed: int | None) -> None:
+    """Fit sigma_v(RMSE) to 50 simulated solo trials; store sigma_VC and the scenario SDs (5.5.1)."""
+    from hicdev.models.wrist_fit import FIT_FILE, FIT_SEED, compute_fit, save_fit
+
+    fit = compute_fit(seed=FIT_SEED if seed is None else seed)
+    path = save_fit(fit, out or FIT_FILE)
+    click.echo(json.dumps({"file": str(path), "coefficients": fit["coefficients"], "sigma_vc": fit["sigma_vc"],
+                           "sigma_v": fit["sigma_v"]}))
+
+
 @main.group()
 def analyze() -> None:
     """Analyses of recorded sessions (chapter 4)."""

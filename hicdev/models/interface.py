@@ -25,3 +25,27 @@ class Participant(Protocol):
 
     def ground_truth(self) -> dict:
         """JSON-able intrinsic state (impedance, desired trajectory); {} if none."""
+
+
+class WristHandleParticipant(Protocol):
+    """The participant at one handle of the dual wrist rig (chapter 5), as its emulator sees it.
+
+    Angles in rad, torques in N m, flexion positive. The rig calls :meth:`step`
+    once per control period (1 ms) and applies the returned torque to the
+    handle beside its own coupling torque. See docs/wrist-model.md.
+    """
+
+    def reset(self, t: float, angle: float) -> None:
+        """Called once before the first step with the handle angle."""
+
+    def step(self, t: float, dt: float, angle: float, velocity: float, coupling_torque: float,
+             target: float | None) -> float:
+        """Wrist torque on the handle over [t, t + dt]: the handle angle/velocity now, the
+        coupling torque the rig's virtual spring puts on this handle now, and the target angle
+        the participant's display shows now (None: no target shown)."""
+
+    def instruct(self, instruction: dict) -> None:
+        """Trial events from the protocol (trial start with scenario and coupling, trial end, cue)."""
+
+    def ground_truth(self) -> dict:
+        """JSON-able model state (k_w, the estimate and its SD, tau_RA, tau_CA, activations)."""

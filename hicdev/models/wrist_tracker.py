@@ -1,0 +1,108 @@
+"""What goes on in the tracking person: Kalman estimate, LQR, stiffness modulation (chapter 5).
+
+A :class:`Tracker` is ``n`` people in the same situation (same visual noise,
+same partner noise) at once, one per column: the filterpy Kalman filter holds
+the estimates as a (2, n) matrix, since its predict and update are matrix
+products. The rig's participant is a tracker with n = 1
+(:mod:`hicdev.models.wrist_participant`); the model-only dyad steps two
+trackers of n trials each (:mod:`hicdev.models.wrist_dyad`).
+
+One :meth:`Tracker.step` is one model sample kappa (200 Hz):
+
+1. predict (eq. 5.13-5.14) with the previous sample's total torque
+   tau_RA + tau_CA + tau_VC (skipped at the trial's first sample);
+2. observe z_v (eq. 5.19) and, coupled, z_h (eq. 5.22) and update (eq. 5.10-5.12);
+3. k_w from the previous sample's rate (eq. 5.26, lower bound of 5.5.1);
+4. tau_RA = -lambda chi_hat (eq. 5.16), tau_CA = k_w e_hat (eq. 5.18);
+5. the rate dk_w/dt for the next sample (eq. 5.27-5.34).
+
+The haptic observation z_h is the thesis' own shortcut (Remark 5.3): it is
+made here from the true target and the partner's visual noise SD, which a
+person could not know. This is the only place that does so.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from hicdev.models import wrist
+from hicdev.models.wrist import WristParams
+
+
+class Tracker:
+    """``n`` tracking wrists with visual noise SD ``sigma_v`` (rad).
+
+    ``partner_sigma_v`` None: solo (eq. 5.21, 5.29); else coupled to a partner
+    of that visual noise SD, with haptic noise eq. 5.24 from ``sigma_vc``
+    (eq. 5.25, 5.30). ``rng`` draws the observation noise: one (2, n)
+    standard-normal block per sample, solo or not, so streams stay aligned.
+    """
+
+    def __init__(self, p: WristParams, n: int, sigma_v: float, rng: np.random.Generator,
+                 partner_sigma_v: float | None = None, sigma_vc: float = 0.0) -> None:
+        if not (isinstance(n, int) and n >= 1):
+            raise ValueError(f"n must be an int >= 1, got {n!r}")
+        if not (np.isfinite(sigma_v) and sigma_v > 0):
+            # sigma_v = 0 makes the filter trust vision fully (deadbeat); against the 1 kHz plant
+            # the loop then runs away (docs/wrist-model.md)
+            raise ValueError(f"sigma_v must be a finite SD > 0 rad, got {sigma_v!r}")
+        if partner_sigma_v is not None and not (np.isfinite(partner_sigma_v) and partner_sigma_v >= 0):
+            raise ValueError(f"partner_sigma_v must be a finite SD >= 0 rad or None, got {partner_sigma_v!r}")
+        self.p, self.n, self.rng = p, n, rng
+        self.coupled = partner_sigma_v is not None
+        self.sigma_v = float(sigma_v)
+        self.sigma_h = wrist.haptic_noise_sd(partner_sigma_v, sigma_vc) if self.coupled else None
+        self.sigma_e = wrist.error_estimate_sd(self.sigma_v, self.sigma_h)  # eq. 5.29 / 5.30
+        self.gain = wrist.lqr_gain(p)
+        self._h, noise = wrist.observation_model(self.sigma_v, self.sigma_h)
+        self._sd = np.sqrt(np.diag(noise))[:, None]
+        kf = KalmanFilter(dim_x=2, dim_z=self._h.shape[0], dim_u=1)
+        kf.F = wrist.transition_matrix(p.ts)
+        kf.Q = wrist.process_covariance(p.sigma_omega2, p.ts)
+        kf.B = wrist.input_vector(p.ts, p.inertia)
+        kf.H, kf.R = self._h, noise
+        kf.x = np.zeros((2, n))
+        kf.P = wrist.stationary_covariance(p, self._h, noise)
+        self.kf = kf
+        self.k_w = np.full(n, p.k_w_start)
+        self._rate = np.zeros(n)
+        self._u = np.zeros((1, n))
+        self._first = True
+        self.e_hat = np.zeros(n)
+        self.tau_ra = np.zeros(n)
+        self.tau_ca = np.zeros(n)
+
+    def step(self, theta_w: np.ndarray, theta_t: np.ndarray, tau_vc: np.ndarray,
+             gap: np.ndarray) -> np.ndarray:
+        """One model sample: the muscle torque tau_RA + tau_CA (n,) to hold until the next.
+
+        ``theta_w`` wrist angle, ``theta_t`` the true target shown, ``tau_vc``
+        the coupling torque now (eq. 5.15; zero solo), ``gap`` = |theta~_w - theta_w|.
+        """
+        p, kf = self.p, self.kf
+        if self._first:
+            self._first = False
+        else:
+            kf.predict(u=self._u)
+            self.k_w = wrist.stiffness_step(self.k_w, self._rate, p)
+        noise = self.rng.standard_normal((2, self.n))
+        z = (theta_w - theta_t) + self._sd * noise[: self._h.shape[0]]
+        kf.update(z, H=self._h)
+        chi = kf.x
+        self.e_hat = -chi[0]
+        self.tau_ra = -(self.gain @ chi)[0]
+        self.tau_ca = self.k_w * self.e_hat
+        self._rate = wrist.stiffness_rate(self.e_hat, self.sigma_e, gap, self.sigma_v, p)
+        torque = self.tau_ra + self.tau_ca
+        self._u = (torque + tau_vc)[None, :]
+        return torque
+
+    @property
+    def estimate_sd(self) -> float:
+        """SD of the filter's estimate of chi_1 after the last update (sqrt P_11)."""
+        return float(np.sqrt(self.kf.P[0, 0]))
+
+    def activations(self) -> tuple[np.ndarray, np.ndarray]:
+        """(a_FCR, a_ECRL) behind the last torque: the net muscle torque tau_RA + tau_CA and k_w."""
+        return wrist.muscle_activations(self.tau_ra + self.tau_ca, self.k_w, self.p)
