@@ -278,12 +278,17 @@ def model_arm(as_json: bool) -> None:
 
 @model.command("wrist-fit")
 @click.option("--out", default=None, help="where to store the fit [default: hicdev/data/wrist_fit.json]")
-@click.option("--seed", default=None, type=int, help="seed of the 50 solo trials [default: the stored fit's]")
-def model_wrist_fit(out: str | None, seed: int | None) -> None:
-    """Fit sigma_v(RMSE) to 50 simulated solo trials; store sigma_VC and the scenario SDs (5.5.1)."""
+@click.option("--seed", default=None, type=int, help="seed of the solo trials [default: 2024]")
+@click.option("--trials", default=50, show_default=True, type=click.IntRange(4), help="solo trials (5.5.1: 50)")
+@click.option("--duration", default=20.0, show_default=True, type=click.FloatRange(1.0), help="s per trial")
+def model_wrist_fit(out: str | None, seed: int | None, trials: int, duration: float) -> None:
+    """Fit sigma_v(RMSE) to simulated solo trials; store sigma_VC and the scenario SDs (5.5.1)."""
     from hicdev.models.wrist_fit import FIT_FILE, FIT_SEED, compute_fit, save_fit
 
-    fit = compute_fit(seed=FIT_SEED if seed is None else seed)
+    try:
+        fit = compute_fit(seed=FIT_SEED if seed is None else seed, n=trials, duration=duration)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
     path = save_fit(fit, out or FIT_FILE)
     click.echo(json.dumps({"file": str(path), "coefficients": fit["coefficients"], "sigma_vc": fit["sigma_vc"],
                            "sigma_v": fit["sigma_v"]}))

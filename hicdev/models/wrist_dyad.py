@@ -140,9 +140,11 @@ class Condition:
     k_w: np.ndarray        # (n, samples) Nm/rad
     t: np.ndarray
 
-    def summary(self) -> dict:
-        """Means over t > 10 s and over trials; the maximum of the temporal mean of k_w."""
-        late = self.t > STEADY_FROM
+    def summary(self, steady_from: float = STEADY_FROM) -> dict:
+        """Means over t > ``steady_from`` and over trials; the maximum of the temporal mean of k_w."""
+        late = self.t > steady_from
+        if not late.any():
+            raise ValueError(f"no samples after t = {steady_from} s in trials of {self.t[-1] + self.t[1]:.3g} s")
         return {"abs_error_deg": float(np.degrees(self.abs_error[:, late].mean())),
                 "k_w_mean": float(self.k_w[:, late].mean()),
                 "k_w_max": float(self.k_w.mean(axis=0).max()),
