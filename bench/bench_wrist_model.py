@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_wrist_model.py [--seeds 1 2 3] [--trials 50] [--models 1 2a 2b 3]
                                                 [--plant physics|eq5.5] [--json FILE] [--step-cost]
+                                                [--clean-rmse-deg D] [--noisy-rmse-deg D]
 
 For each interaction function: 50 dyad trials per condition (CC, CN/NC, NN) and
 50 solo trials per scenario (SC, SN) per seed (section 5.5.2), with the scenario
@@ -19,9 +20,11 @@ import json
 import os
 import time
 
+import numpy as np
+
 from hicdev.models.wrist import INTERACTION_MODELS, WristParams
 from hicdev.models.wrist_dyad import chapter5_conditions, pool
-from hicdev.models.wrist_fit import load_scenarios
+from hicdev.models.wrist_fit import FIT_FILE, load_scenarios
 
 
 def checks(summary: dict) -> dict:
@@ -72,8 +75,15 @@ def main() -> None:
     ap.add_argument("--plant", default="physics", choices=["physics", "eq5.5"])
     ap.add_argument("--json", default=None, help="also write the results here")
     ap.add_argument("--step-cost", action="store_true")
+    ap.add_argument("--clean-rmse-deg", type=float, default=None,
+                    help="solo RMSE input of the clean scenario instead of the stored fit's (sensitivity)")
+    ap.add_argument("--noisy-rmse-deg", type=float, default=None, help="the same for the noisy scenario")
     args = ap.parse_args()
     scen = load_scenarios()
+    fit = np.polynomial.Polynomial(json.loads(FIT_FILE.read_text())["coefficients"])
+    for key, value in (("clean", args.clean_rmse_deg), ("noisy", args.noisy_rmse_deg)):
+        if value is not None:
+            scen[key] = float(fit(np.radians(value)))
     print(f"# sigma_v clean {scen['clean']:.4f} rad, noisy {scen['noisy']:.4f} rad, sigma_VC {scen['sigma_vc']:.4f}"
           f" rad; seeds {args.seeds}; {args.trials} trials per condition and seed; plant {args.plant}; "
           f"cpus {os.cpu_count()}")
