@@ -134,6 +134,16 @@ def test_stationary_covariance_is_a_fixed_point_of_eq_5_11_5_12_5_14():
     a, omega = wrist.transition_matrix(P.ts), wrist.process_covariance(P.sigma_omega2, P.ts)
     g = prior @ h.T @ np.linalg.inv(h @ prior @ h.T + n)
     assert a @ ((np.eye(2) - g @ h) @ prior) @ a.T + omega == pytest.approx(prior, rel=1e-10)
+    # and the filter iterated from Omega converges to it
+    it = omega.copy()
+    for _ in range(5000):
+        g = it @ h.T @ np.linalg.inv(h @ it @ h.T + n)
+        it = a @ ((np.eye(2) - g @ h) @ it) @ a.T + omega
+    assert it == pytest.approx(prior, rel=1e-8)
+    h2, n2 = wrist.observation_model(0.03, 0.05)  # the dyadic H has two equal rows
+    prior2 = wrist.stationary_covariance(P, h2, n2)
+    g2 = prior2 @ h2.T @ np.linalg.inv(h2 @ prior2 @ h2.T + n2)
+    assert a @ ((np.eye(2) - g2 @ h2) @ prior2) @ a.T + omega == pytest.approx(prior2, rel=1e-10)
 
 
 def test_tracker_step_is_lqr_plus_stiffness():
@@ -146,6 +156,25 @@ def test_tracker_step_is_lqr_plus_stiffness():
     assert tr.tau_ca == pytest.approx(P.k_w_start * -chi[0])                 # eq. 5.18, e = -chi_1
     assert torque == pytest.approx(tr.tau_ra + tr.tau_ca)
     assert np.all(np.sign(tr.e_hat) == np.sign(theta_t - theta_w))           # the estimate follows z
+
+
+@pytest.mark.parametrize("partner", [None, 0.11])
+def test_steady_state_filter_gives_the_full_filters_estimates(partner):
+    full = Tracker(P, 1, 0.04, np.random.default_rng(9), partner_sigma_v=partner, sigma_vc=0.012)
+    steady = Tracker(P, 1, 0.04, np.random.default_rng(9), partner_sigma_v=partner, sigma_vc=0.012,
+                     steady_state=True)
+    theta = dtheta = 0.0
+    for k in range(1000):
+        target = np.array([wrist.multisine_target(1.547 + k * P.ts)])
+        a = full.step(np.array([theta]), target, np.zeros(1), np.zeros(1))
+        b = steady.step(np.array([theta]), target, np.zeros(1), np.zeros(1))
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-12)
+        theta, dtheta = theta + P.ts * dtheta, dtheta + P.ts / P.inertia * a[0]
+    assert steady.kf.x == pytest.approx(full.kf.x, rel=1e-9, abs=1e-12)
+    assert steady.estimate_sd == pytest.approx(full.estimate_sd, rel=1e-9)
+    assert np.abs(steady.k_w - P.k_w_start).max() > 1.0  # the run modulated k_w
+    with pytest.raises(ValueError, match="steady_state works on one column"):
+        Tracker(P, 2, 0.04, np.random.default_rng(9), steady_state=True)
 
 
 def test_tracker_refuses_a_noise_free_view():

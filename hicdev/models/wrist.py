@@ -14,6 +14,7 @@ model-only dyad (:mod:`hicdev.models.wrist_dyad`) share the same code.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
@@ -134,8 +135,13 @@ def draw_target_start(rng: np.random.Generator, n: int | None = None) -> np.ndar
 
 def lqr_gain(p: WristParams) -> np.ndarray:
     """lambda (1, 2) of eq. 5.16 minimising eq. 5.17 for the state equation 5.7."""
-    a, b = transition_matrix(p.ts), input_vector(p.ts, p.inertia)
-    q, r = np.diag(p.q_weights), np.array([[p.r]])
+    return _lqr_gain(p.ts, p.inertia, tuple(p.q_weights), p.r).copy()
+
+
+@lru_cache(maxsize=64)  # a trial start must not wait for a Riccati solve
+def _lqr_gain(ts: float, inertia: float, q_weights: tuple[float, float], r_weight: float) -> np.ndarray:
+    a, b = transition_matrix(ts), input_vector(ts, inertia)
+    q, r = np.diag(q_weights), np.array([[r_weight]])
     s = solve_discrete_are(a, b, q, r)
     return np.linalg.solve(r + b.T @ s @ b, b.T @ s @ a)
 
@@ -162,19 +168,21 @@ def error_estimate_sd(sigma_v: float, sigma_h: float | None = None) -> float:
     return float(np.sqrt(sigma_v**2 * sigma_h**2 / den)) if den > 0 else 0.0
 
 
-def stationary_covariance(p: WristParams, h: np.ndarray, n: np.ndarray, iterations: int = 4000) -> np.ndarray:
-    """The a-priori P the filter converges to (eq. 5.11, 5.12, 5.14 iterated).
+def stationary_covariance(p: WristParams, h: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """The a-priori P the filter converges to: the fixed point of eq. 5.11, 5.12 and 5.14.
 
     A trial's filter starts here: the noise is "known from experience" (5.2.1).
-    Iterated rather than solved as a Riccati equation, so a noise-free view (N = 0) works too.
+    The filter's Riccati equation is the dual of the LQR's: solved by
+    ``solve_discrete_are(A^T, H^T, Omega, N)``; N must be positive definite.
     """
-    a, omega = transition_matrix(p.ts), process_covariance(p.sigma_omega2, p.ts)
-    prior = omega.copy()
-    eye = np.eye(2)
-    for _ in range(iterations):
-        g = prior @ h.T @ np.linalg.inv(h @ prior @ h.T + n)
-        prior = a @ ((eye - g @ h) @ prior) @ a.T + omega
-    return prior
+    key = (p.ts, p.sigma_omega2, tuple(map(tuple, np.asarray(h, float))), tuple(map(tuple, np.asarray(n, float))))
+    return _stationary_covariance(*key).copy()
+
+
+@lru_cache(maxsize=256)
+def _stationary_covariance(ts: float, sigma_omega2: float, h: tuple, n: tuple) -> np.ndarray:
+    a, omega = transition_matrix(ts), process_covariance(sigma_omega2, ts)
+    return solve_discrete_are(a.T, np.array(h).T, omega, np.array(n))
 
 
 # ---- stiffness modulation (eq. 5.26-5.34) ----------------------------------

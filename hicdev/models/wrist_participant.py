@@ -197,7 +197,7 @@ class WristParticipant:
         if "k_vc" in ins:
             params = dataclasses.replace(params, k_vc=float(ins["k_vc"]))
         self._tracker = Tracker(params, 1, sigma_v, rng, partner_sigma_v=partner,
-                                sigma_vc=self.scenarios["sigma_vc"])
+                                sigma_vc=self.scenarios["sigma_vc"], steady_state=True)
         self._trial = {"k_vc": params.k_vc}
         self._trials += 1
         self._tick = 0

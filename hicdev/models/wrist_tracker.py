@@ -37,10 +37,15 @@ class Tracker:
     of that visual noise SD, with haptic noise eq. 5.24 from ``sigma_vc``
     (eq. 5.25, 5.30). ``rng`` draws the observation noise: one (2, n)
     standard-normal block per sample, solo or not, so streams stay aligned.
+
+    The filter starts at its stationary covariance, where eq. 5.11-5.14 keep
+    it; ``steady_state`` (n = 1 only) then uses filterpy's steady-state
+    predict/update with that fixed gain: the same estimate, a fifth of the
+    cost, for the rig's participant.
     """
 
     def __init__(self, p: WristParams, n: int, sigma_v: float, rng: np.random.Generator,
-                 partner_sigma_v: float | None = None, sigma_vc: float = 0.0) -> None:
+                 partner_sigma_v: float | None = None, sigma_vc: float = 0.0, steady_state: bool = False) -> None:
         if not (isinstance(n, int) and n >= 1):
             raise ValueError(f"n must be an int >= 1, got {n!r}")
         if not (np.isfinite(sigma_v) and sigma_v > 0):
@@ -64,6 +69,13 @@ class Tracker:
         kf.H, kf.R = self._h, noise
         kf.x = np.zeros((2, n))
         kf.P = wrist.stationary_covariance(p, self._h, noise)
+        if steady_state:
+            if n != 1:
+                raise ValueError("steady_state works on one column (n = 1); filterpy's steady-state update "
+                                 "takes a single measurement vector")
+            kf.K = kf.P @ self._h.T @ np.linalg.inv(self._h @ kf.P @ self._h.T + noise)
+            kf.P = (np.eye(2) - kf.K @ self._h) @ kf.P  # the stationary posterior, for estimate_sd
+        self.steady_state = steady_state
         self.kf = kf
         self.k_w = np.full(n, p.k_w_start)
         self._rate = np.zeros(n)
@@ -84,11 +96,17 @@ class Tracker:
         if self._first:
             self._first = False
         else:
-            kf.predict(u=self._u)
+            if self.steady_state:
+                kf.predict_steadystate(u=self._u)
+            else:
+                kf.predict(u=self._u)
             self.k_w = wrist.stiffness_step(self.k_w, self._rate, p)
         noise = self.rng.standard_normal((2, self.n))
         z = (theta_w - theta_t) + self._sd * noise[: self._h.shape[0]]
-        kf.update(z, H=self._h)
+        if self.steady_state:
+            kf.update_steadystate(z)
+        else:
+            kf.update(z, H=self._h)
         chi = kf.x
         self.e_hat = -chi[0]
         self.tau_ra = -(self.gain @ chi)[0]
