@@ -95,6 +95,6 @@ def load_scenarios(path: str | Path = FIT_FILE) -> dict:
                "sigma_vc": float(fit["sigma_vc"])}
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: not a wrist fit ({exc}); make one with `hicdev model wrist-fit`") from None
-    check_scenarios({**fit, "eta_int3_sign_change": fit.get("eta_int3_sign_change",
-                                                             wrist.eta_int_3_sign_change(WristParams()))})
+    check_scenarios({"sigma_v": out, "sigma_vc": out["sigma_vc"],
+                     "eta_int3_sign_change": wrist.eta_int_3_sign_change(WristParams())})
     return out

@@ -80,7 +80,7 @@ class WristParticipant:
 
     def reset(self, t: float, angle: float) -> None:
         """Before the first step: relaxed, no trial."""
-        self.t, self.angle = float(t), float(angle)
+        self.t = float(t)
         self._tracker, self._trial, self._torque, self._tick = None, {}, 0.0, 0
         self._ready = True
 
@@ -149,7 +149,7 @@ class WristParticipant:
         if abs(dt - self.control_period) > 1e-12:
             raise ValueError(f"step dt = {dt!r} s differs from the participant's control_period "
                              f"{self.control_period!r} s")
-        self.t, self.angle = t + dt, angle
+        self.t = t + dt
         tracker = self._tracker
         if tracker is None:
             return 0.0
