@@ -180,6 +180,8 @@ def test_steady_state_filter_gives_the_full_filters_estimates(partner):
 def test_tracker_refuses_a_noise_free_view():
     with pytest.raises(ValueError, match="sigma_v must be a finite SD > 0"):
         Tracker(P, 1, 0.0, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="needs haptic noise"):
+        Tracker(P, 1, 0.03, np.random.default_rng(0), partner_sigma_v=0.0, sigma_vc=0.0)
 
 
 # ---- stiffness modulation, eq. 5.26-5.34 ------------------------------------------

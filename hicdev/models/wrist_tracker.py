@@ -58,6 +58,8 @@ class Tracker:
         self.coupled = partner_sigma_v is not None
         self.sigma_v = float(sigma_v)
         self.sigma_h = wrist.haptic_noise_sd(partner_sigma_v, sigma_vc) if self.coupled else None
+        if self.coupled and not self.sigma_h > 0:
+            raise ValueError("a coupled trial needs haptic noise: partner_sigma_v or sigma_vc must be > 0")
         self.sigma_e = wrist.error_estimate_sd(self.sigma_v, self.sigma_h)  # eq. 5.29 / 5.30
         self.gain = wrist.lqr_gain(p)
         self._h, noise = wrist.observation_model(self.sigma_v, self.sigma_h)
