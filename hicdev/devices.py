@@ -81,3 +81,39 @@ class ForceSensor(Protocol):
     def fresh(self) -> bool: ...           # the last read() took a new, consistent sample
     @property
     def pending(self) -> bool: ...         # a new sample arrived that read() has not taken yet
+
+
+@dataclass
+class EmgBlock:
+    """Samples an EMG source delivered since the last read, oldest first.
+
+    ``index`` counts samples since the stream started, including the ones the
+    source knows it lost (a gap in ``index`` is a reported gap), so
+    ``index / rate`` is the source's own clock. ``host_time`` is the host's
+    monotonic clock when each sample's last byte arrived (for clock fits).
+    """
+
+    index: np.ndarray       # (n,) int64
+    uv: np.ndarray          # (n, channels) float64, microvolts at the electrodes
+    host_time: np.ndarray   # (n,) float64, s (time.monotonic)
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+
+@runtime_checkable
+class EmgSource(Protocol):
+    """A multichannel surface-EMG amplifier streaming at a fixed rate."""
+
+    name: str
+
+    def start(self) -> None: ...           # start streaming (sample index 0 is the first sample after this)
+    def stop(self) -> None: ...
+    def read(self, min_samples: int = 0, timeout: float = 1.0) -> EmgBlock: ...  # new samples; waits for min_samples
+    def close(self) -> None: ...
+    @property
+    def rate(self) -> float: ...           # Hz, nominal
+    @property
+    def channels(self) -> tuple[str, ...]: ...  # channel labels, e.g. ("FCR", "ECRL", "ch3", ...)
+    @property
+    def alive(self) -> bool: ...           # False once the link ended (closed, vanished, stalled)
