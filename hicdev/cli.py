@@ -56,9 +56,9 @@ def main() -> None:
 
 
 @main.command()
-@click.argument("rig_kind", type=click.Choice(["linear-axes"]))
-@click.option("--rig", "rig_file", default="rigs/linear-axes.toml", show_default=True,
-              type=click.Path(exists=True, dir_okay=False),
+@click.argument("rig_kind", type=click.Choice(["linear-axes", "cyton"]))
+@click.option("--rig", "rig_file", default=None, show_default="rigs/linear-axes.toml",
+              type=click.Path(dir_okay=False),
               help="rig file (TOML) describing node ids and the emulated physics")
 @click.option("--bus", help="bus to serve on, overriding the rig file (e.g. socketcan:vcan0, remote:ws://127.0.0.1:54701/)")
 @click.option("--lockstep", is_flag=True, help="advance the simulation only on SYNC, timers on simulated time")
@@ -69,8 +69,13 @@ def main() -> None:
 @click.option("--seed", type=int, default=None,
               help="the emulated rig's seed (noise, participant), overriding [emulator] seed; a protocol session "
                    "over --instructions must run with the same one")
-def emulate(rig_kind: str, rig_file: str, bus: str | None, lockstep: bool, duration: float | None,
-            instructions: str | None, seed: int | None) -> None:
+@click.option("--link", default=None, help="cyton: also serve the pty at this stable symlink")
+@click.option("--activation", default="0.2,0.1", show_default=True, help="cyton: constant FCR,ECRL activations")
+@click.option("--fault", "faults", multiple=True,
+              help="cyton: loose:CH, saturation:CH (channel 1-8), drop:P, corrupt:P (per byte), extra:P (per packet)")
+def emulate(rig_kind: str, rig_file: str | None, bus: str | None, lockstep: bool, duration: float | None,
+            instructions: str | None, seed: int | None, link: str | None, activation: str,
+            faults: tuple[str, ...]) -> None:
     """Run an emulated rig as its own process, for any client on that bus.
 
     With --instructions, a protocol run in another process (`hicdev run PROTOCOL`
@@ -80,10 +85,17 @@ def emulate(rig_kind: str, rig_file: str, bus: str | None, lockstep: bool, durat
     """
     import time
 
+    if rig_kind == "cyton":  # an EMG board on a pseudo-terminal, on the wall clock (docs/emg.md)
+        from hicdev.cli_cyton import serve
+
+        if lockstep or bus or instructions or rig_file:
+            raise click.UsageError("emulate cyton serves a pty on the wall clock: --link, --seed, --activation, "
+                                   "--fault and --duration apply, not --rig, --bus, --lockstep or --instructions")
+        return serve(link, 0 if seed is None else seed, activation, faults, duration)
     from hicdev.rig import EmulatedRig
     from hicdev.wire.participant_link import LinkError, parse_address
 
-    cfg = _load(rig_file, bus)
+    cfg = _load(rig_file or "rigs/linear-axes.toml", bus)
     if seed is not None:
         if seed < 0:
             raise click.BadParameter(f"a seed must be >= 0, got {seed}", param_hint="--seed")
