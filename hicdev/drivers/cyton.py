@@ -16,6 +16,7 @@ byte inside an intact frame cannot be seen by anyone, BrainFlow included.
 from __future__ import annotations
 
 import collections
+import select
 import threading
 import time
 from dataclasses import dataclass
@@ -207,6 +208,8 @@ class CytonBoard:
         self.stall_timeout = stall_timeout
         self.reply_timeout = reply_timeout
         self.baudrate = baudrate
+        self._last_byte = self._last_frame = 0.0
+        self._reported: str | None = None
         self.events: list[DeviceEvent] = []
         self.banner = ""
         self.lost = 0
@@ -244,6 +247,8 @@ class CytonBoard:
         self._parser = PacketParser()
         self._seq = _Sequencer()
         self._running = True
+        self._last_byte = self._last_frame = time.monotonic()
+        self._reported = None
         self._write(b"b")
         self._thread = threading.Thread(target=self._reader, name=f"{self.name}-reader", daemon=True)
         self._thread.start()
@@ -296,37 +301,46 @@ class CytonBoard:
 
     # -- internals ---------------------------------------------------------------------------------
     def _reader(self) -> None:
-        ser = self._ser
-        last_byte = last_frame = time.monotonic()
-        reported = None
         while self._running:
-            try:
-                data = ser.read(max(1, ser.in_waiting))
-            except (OSError, serial.SerialException, TypeError, AttributeError) as exc:
-                self._end("port_closed", f"port {self.port} closed or vanished: {exc}")
-                break
-            now = time.monotonic()
-            if data:
-                last_byte = now
-                rows = self._parse(data, now)
-                if rows:
-                    last_frame = now
-                    reported = None
-                    with self._cond:
-                        self._queue.extend(rows)
-                        self._cond.notify_all()
-            if now - last_byte > self.stall_timeout and reported != "stalled":
-                reported = "stalled"
-                self._flush_held(now)
-                self._event("stalled", f"no byte on {self.port} for {now - last_byte:.2f} s while streaming")
-            elif now - last_frame > self.stall_timeout and now - last_byte <= self.stall_timeout \
-                    and reported != "garbled":
-                reported = "garbled"
-                self._event("garbled", f"bytes on {self.port} but no valid packet for {now - last_frame:.2f} s "
-                            f"({self._parser.skipped} bytes skipped): wrong baud rate or framing? "
-                            f"(the Cyton talks {BAUD} 8-N-1)")
+            self._pump(0.05)
         with self._cond:
             self._cond.notify_all()
+
+    def _pump(self, wait: float) -> bool:
+        """Take what the port has (waiting up to ``wait`` s for a first byte), parse, queue, supervise.
+        False once the port is gone."""
+        ser = self._ser
+        try:
+            n = ser.in_waiting
+            if not n and wait > 0 and select.select([ser.fileno()], [], [], wait)[0]:
+                n = ser.in_waiting
+                if not n:
+                    raise serial.SerialException("the port is readable but has no data (device disconnected?)")
+            data = ser.read(n) if n else b""
+        except (OSError, serial.SerialException, TypeError, AttributeError, ValueError) as exc:
+            self._end("port_closed", f"port {self.port} closed or vanished: {exc}")
+            return False
+        now = time.monotonic()
+        if data:
+            self._last_byte = now
+            rows = self._parse(data, now)
+            if rows:
+                self._last_frame = now
+                self._reported = None
+                with self._cond:
+                    self._queue.extend(rows)
+                    self._cond.notify_all()
+        quiet, unframed = now - self._last_byte, now - self._last_frame
+        if quiet > self.stall_timeout and self._reported != "stalled":
+            self._reported = "stalled"
+            self._flush_held(now)
+            self._event("stalled", f"no byte on {self.port} for {quiet:.2f} s while streaming")
+        elif unframed > self.stall_timeout >= quiet and self._reported != "garbled":
+            self._reported = "garbled"
+            self._event("garbled", f"bytes on {self.port} but no valid packet for {unframed:.2f} s "
+                        f"({self._parser.skipped} bytes skipped): wrong baud rate or framing? "
+                        f"(the Cyton talks {BAUD} 8-N-1)")
+        return True
 
     def _parse(self, data: bytes, now: float) -> list[tuple[int, np.ndarray, float]]:
         skipped, resyncs = self._parser.skipped, self._parser.resyncs

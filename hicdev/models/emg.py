@@ -30,6 +30,7 @@ import numpy as np
 from scipy import signal
 
 MUSCLES = ("FCR", "ECRL")
+_BLOCK = 250  # noise is drawn this many samples at a time
 
 
 class ActivationSource(Protocol):
@@ -99,6 +100,7 @@ class SurfaceEmgModel:
         self._mains_phase = self._rng.uniform(0, 2 * np.pi, c.channels)
         self._wander = np.zeros(c.channels)
         self._wander_alpha = np.exp(-2 * np.pi * 1.0 / c.fs)  # 1 Hz first-order wander
+        self._pool = np.zeros((4, 0, c.channels))
         self.loose: set[int] = set()
         self.saturated: set[int] = set()
         self.sample = 0
@@ -116,26 +118,35 @@ class SurfaceEmgModel:
         c = self.config
         a = np.clip(np.asarray(activation, dtype=float), 0.0, 1.0)
         n = a.shape[0]
-        draws = self._rng.standard_normal((n, 4, c.channels))  # band source, electrode, amplifier, wander
-        band, self._zi = signal.sosfilt(self._sos, draws[:, 0], axis=0, zi=self._zi)
+        band, electrode, amplifier, wander = self._noise(n)
         amplitude = np.zeros((n, c.channels))
         for m, ch in enumerate(c.muscle_channels):
             amplitude[:, ch] = a[:, m] * c.mvc_rms_uv[m]
-        emg = band * self._unit * amplitude * np.asarray(c.channel_gain)
+        emg = band * amplitude * np.asarray(c.channel_gain)
         t = (self.sample + np.arange(n)) / c.fs
         mains_gain = np.ones(c.channels)
         for ch in self.loose:
             emg[:, ch] *= 0.05
             mains_gain[ch] = 50.0
         mains = c.mains_uv * mains_gain * np.sin(2 * np.pi * c.mains_hz * t[:, None] + self._mains_phase)
-        uv = emg + c.electrode_noise_uv * draws[:, 1] + c.amplifier_noise_uv * draws[:, 2] + mains
-        wander = self._wander_run(draws[:, 3])
+        uv = emg + c.electrode_noise_uv * electrode + c.amplifier_noise_uv * amplifier + mains
         for ch in self.loose:
             uv[:, ch] += wander[:, ch]
         for ch in self.saturated:
             uv[:, ch] += c.saturation_offset_uv
         self.sample += n
         return uv
+
+    def _noise(self, n: int) -> np.ndarray:
+        """The next n rows of the activation-free sources (unit band noise, electrode, amplifier, wander),
+        drawn and filtered in fixed blocks so any way of asking gives the same samples."""
+        while self._pool.shape[1] < n:
+            draws = self._rng.standard_normal((_BLOCK, 4, self.config.channels))
+            band, self._zi = signal.sosfilt(self._sos, draws[:, 0], axis=0, zi=self._zi)
+            block = np.stack([band * self._unit, draws[:, 1], draws[:, 2], self._wander_run(draws[:, 3])])
+            self._pool = np.concatenate([self._pool, block], axis=1)
+        out, self._pool = self._pool[:, :n], self._pool[:, n:]
+        return out
 
     def _wander_run(self, white: np.ndarray) -> np.ndarray:
         """First-order low-pass of white noise, scaled to ``loose_wander_uv`` RMS, state carried on."""
