@@ -6,8 +6,8 @@ Real time: the emulator streams on the wall clock with a crystal error of
 --drift-ppm; the driver reads; the clock fit (hicdev.analysis.emg.fit_sample_clock)
 on the host arrival times gives the rate, the drift it recovers, and how late
 samples arrive after the fitted line (p50, p99, max). Lockstep: the emulator is
-advanced in 1 ms control cycles and the driver reads the samples of each cycle;
-wall time per simulated second. Processing: envelope() on 10 min of 8 channels.
+advanced every 1 ms (each cycle of a 1 kHz loop) or every 20 ms, and the driver
+reads the samples of each advance; wall time per simulated second. Processing: envelope() on 10 min of 8 channels.
 """
 
 from __future__ import annotations
@@ -43,20 +43,20 @@ def real_time(seconds: float, drift_ppm: float) -> None:
           f"p50 {np.percentile(late, 50):.2f} ms, p99 {np.percentile(late, 99):.2f} ms, max {late.max():.2f} ms")
 
 
-def lockstep(seconds: float) -> None:
+def lockstep(seconds: float, step: float) -> None:
     with CytonEmulator(ConstantActivation(0.3, 0.1), seed=1, lockstep=True) as emu:
         board = CytonBoard("serial:" + emu.path)
         board.open()
         board.start()
-        n, got = int(round(seconds / 0.001)), 0
+        n, got = int(round(seconds / step)), 0
         t0 = time.perf_counter()
         for k in range(1, n + 1):
-            got += len(board.read(min_samples=emu.advance(k * 0.001), timeout=2.0))
+            got += len(board.read(min_samples=emu.advance(k * step), timeout=2.0))
         wall = time.perf_counter() - t0
         board.close()
     assert got == math.floor(round(seconds * 250, 9)), got
-    print(f"lockstep: {seconds:g} s simulated ({got} samples, {n} cycles) in {wall:.2f} s wall, "
-          f"{seconds / wall:.1f}x real time, {wall / n * 1e6:.0f} us per cycle")
+    print(f"lockstep, advance every {step * 1e3:g} ms: {seconds:g} s simulated ({got} samples) in {wall:.2f} s "
+          f"wall, {seconds / wall:.1f}x real time, {wall / n * 1e6:.0f} us per advance")
 
 
 def processing() -> None:
@@ -74,7 +74,8 @@ def main() -> None:
     ap.add_argument("--lockstep-seconds", type=float, default=20.0)
     args = ap.parse_args()
     real_time(args.seconds, args.drift_ppm)
-    lockstep(args.lockstep_seconds)
+    lockstep(args.lockstep_seconds, 0.001)   # every control cycle of a 1 kHz loop
+    lockstep(args.lockstep_seconds, 0.020)   # batches of 5 samples
     processing()
 
 
