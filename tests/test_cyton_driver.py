@@ -198,3 +198,10 @@ def test_the_real_time_stream_runs_on_the_wall_clock(rig):
     board.stop()
     assert len(block) >= 100 and block.index.tolist() == list(range(len(block)))
     assert np.array_equal(block.uv, emu.history()["counts"][: len(block)] * uv_per_count(24))
+
+
+def test_a_port_that_cannot_be_opened_is_a_one_line_device_error(tmp_path):
+    with pytest.raises(DeviceError, match=r"serial:/nonexistent/tty.*cannot be opened"):
+        CytonBoard("serial:/nonexistent/tty").open()
+    with pytest.raises(DeviceError, match=r"expected serial:PATH"):
+        CytonBoard("/dev/ttyUSB0").open()
