@@ -57,7 +57,7 @@ def test_clock_fit_recovers_offset_and_drift_from_delayed_arrivals(seed):
     arrival[rng.random(k.size) < 0.01] += 0.05                                # some late bursts
     fit = fit_sample_clock(k, arrival, FS)
     assert fit.drift_ppm == pytest.approx(drift, abs=1.0)
-    assert fit.offset == pytest.approx(offset + 0.004, abs=2e-4)
+    assert fit.times(np.array([0]))[0] == pytest.approx(offset + 0.004, abs=2e-4)
 
 
 def test_bad_input_is_a_clear_error():

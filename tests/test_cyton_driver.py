@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 
+from hicdev.analysis.emg import lockstep_clock
 from hicdev.devices import DeviceError, EmgSource
 from hicdev.drivers.cyton import CytonBoard, uv_per_count
 from hicdev.emulators.cyton import CytonEmulator, WireFaults
@@ -71,6 +72,20 @@ def test_lockstep_delivers_exactly_the_generated_samples_bit_identical(rig):
     board.open()
     board.start()
     assert not np.array_equal(_lockstep_run(emu, board, 2.0)[1], runs[0])
+
+
+def test_lockstep_sample_times_map_exactly_onto_control_time(rig):
+    emu, board = rig()
+    board.open()
+    for n in range(1, 1238):                                  # bring-up and idle cycles before the start
+        emu.advance(n * DT)
+    t_start = 1237 * DT                                       # the control time at which start() is called
+    board.start()
+    index, _ = _lockstep_run(emu, board, 1.0, t0=t_start)
+    assert emu.t_start == t_start
+    times = lockstep_clock(t_start, 250.0).times(index)
+    assert np.array_equal(times, emu.history()["time"])
+    assert index.size == 250 and times[-1] == pytest.approx(t_start + 1.0, abs=1e-12)
 
 
 def test_gains_set_over_the_wire_scale_the_counts(rig):

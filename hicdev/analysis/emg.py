@@ -23,7 +23,8 @@ The clock: in lockstep sample k of a stream started at control time t_b is at
 t_b + (k + 1) / rate exactly; in real time :func:`fit_sample_clock` fits an
 offset and a rate (the board's crystal drifts against the host's) to the host
 arrival times, as the line that lies below every arrival and closest to them
-(delays only ever add, so the lower edge is the transport's fixed latency).
+(delays only ever add, so the lower edge is the transport's fixed latency):
+its start is the board's start as the host sees it, plus that latency.
 """
 
 from __future__ import annotations
@@ -45,9 +46,9 @@ SG_CUTOFF_HZ = 10.0
 
 @dataclass(frozen=True)
 class SampleClock:
-    """Control time of EMG sample k: ``offset + k * period``."""
+    """Control time of EMG sample k: ``start + (k + 1) * period`` (sample 0 is one period after the start)."""
 
-    offset: float
+    start: float
     period: float
     nominal_rate: float
 
@@ -57,16 +58,16 @@ class SampleClock:
         return (1.0 / (self.period * self.nominal_rate) - 1.0) * 1e6
 
     def times(self, index: np.ndarray) -> np.ndarray:
-        return self.offset + np.asarray(index, dtype=float) * self.period
+        return self.start + (np.asarray(index, dtype=float) + 1.0) * self.period
 
 
 def lockstep_clock(t_start: float, rate: float) -> SampleClock:
     """The exact mapping in lockstep: sample k belongs to t_start + (k + 1) / rate."""
-    return SampleClock(t_start + 1.0 / rate, 1.0 / rate, rate)
+    return SampleClock(t_start, 1.0 / rate, rate)
 
 
 def fit_sample_clock(index: np.ndarray, arrival: np.ndarray, rate: float) -> SampleClock:
-    """Offset and period from host arrival times (s) of samples ``index``, in real time.
+    """Start and period from host arrival times (s) of samples ``index``, in real time.
 
     The line a + b k with a + b k <= arrival_k for every k that minimises the
     summed gaps (a linear programme; scipy's HiGHS). Arrival times must be on
@@ -85,7 +86,7 @@ def fit_sample_clock(index: np.ndarray, arrival: np.ndarray, rate: float) -> Sam
     if not res.success:
         raise ValueError(f"fit_sample_clock: no clock fits these arrivals ({res.message})")
     a, b = res.x
-    return SampleClock(t0 + a - b * k0, b, rate)
+    return SampleClock(t0 + a - b * (k0 + 1.0), b, rate)
 
 
 def _zero_phase(sos: np.ndarray, x: np.ndarray) -> np.ndarray:

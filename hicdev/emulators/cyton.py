@@ -136,15 +136,16 @@ class CytonEmulator:
             self.model.set_fault(kind, channel, on)
 
     def history(self) -> dict[str, np.ndarray]:
-        """What was generated since the stream started (``record=True``): per sample its index,
-        counter, electrode uV, ADC counts, gains, and whether the wire damaged or withheld it."""
+        """What was generated since the stream started (``record=True``): per sample its index, time
+        (simulated, or monotonic in real time), counter, electrode uV, ADC counts, gains, and whether
+        the wire damaged or withheld it."""
         with self._lock:
             rows = list(self._hist)
         if not rows:
-            return {"index": np.zeros(0, int), "counter": np.zeros(0, int), "uv": np.zeros((0, 8)),
+            return {"index": np.zeros(0, int), "time": np.zeros(0), "counter": np.zeros(0, int), "uv": np.zeros((0, 8)),
                     "counts": np.zeros((0, 8), int), "gains": np.zeros((0, 8), int), "damaged": np.zeros(0, bool)}
         return {k: np.concatenate([r[i] for r in rows]) for i, k in
-                enumerate(("index", "counter", "uv", "counts", "gains", "damaged"))}
+                enumerate(("index", "time", "counter", "uv", "counts", "gains", "damaged"))}
 
     def line_settings(self) -> LineSettings:
         """The client's current line settings, read from the pty."""
@@ -282,7 +283,7 @@ class CytonEmulator:
         self.counter = int((self.counter + n) % 256)
         self.sent += n
         if self.record:
-            self._hist.append((k, counters, uv, counts, np.tile(self.gains, (n, 1)), damaged))
+            self._hist.append((k, t, counters, uv, counts, np.tile(self.gains, (n, 1)), damaged))
         if chunks:
             self._write(b"".join(chunks))
         return n
