@@ -16,7 +16,6 @@ byte inside an intact frame cannot be seen by anyone, BrainFlow included.
 from __future__ import annotations
 
 import collections
-import select
 import threading
 import time
 from dataclasses import dataclass
@@ -231,9 +230,13 @@ class CytonBoard:
         except SerialPortError as exc:
             raise DeviceError(f"{self.name}: {exc}") from None
         self._alive = True
-        self._ser.reset_input_buffer()
-        self._ser.write(b"s")  # a board left streaming by an earlier session stops first
-        self._drain_quiet(0.05)
+        try:
+            self._ser.reset_input_buffer()
+            self._ser.write(b"s")  # a board left streaming by an earlier session stops first
+            self._drain_quiet(0.05)
+        except (OSError, serial.SerialException) as exc:
+            self._alive = False
+            raise DeviceError(f"{self.name}: port {self.port} failed before the soft reset: {exc}") from None
         self.banner = self._command(b"v", "soft reset")
         self._command(b"d", "default channel settings")
         for ch, gain in enumerate(self.gains):
@@ -301,22 +304,20 @@ class CytonBoard:
 
     # -- internals ---------------------------------------------------------------------------------
     def _reader(self) -> None:
-        while self._running:
-            self._pump(0.05)
+        while self._running and self._pump():
+            pass
         with self._cond:
             self._cond.notify_all()
 
-    def _pump(self, wait: float) -> bool:
-        """Take what the port has (waiting up to ``wait`` s for a first byte), parse, queue, supervise.
-        False once the port is gone."""
+    def _pump(self) -> bool:
+        """Take what the port has (waiting up to the port's timeout for a first byte), parse, queue,
+        supervise. False once the port is gone."""
         ser = self._ser
         try:
             n = ser.in_waiting
-            if not n and wait > 0 and select.select([ser.fileno()], [], [], wait)[0]:
-                n = ser.in_waiting
-                if not n:
-                    raise serial.SerialException("the port is readable but has no data (device disconnected?)")
-            data = ser.read(n) if n else b""
+            data = ser.read(n) if n else ser.read(1)
+            if len(data) == 1:
+                data += ser.read(ser.in_waiting)
         except (OSError, serial.SerialException, TypeError, AttributeError, ValueError) as exc:
             self._end("port_closed", f"port {self.port} closed or vanished: {exc}")
             return False
