@@ -140,12 +140,14 @@ class SurfaceEmgModel:
     def _noise(self, n: int) -> np.ndarray:
         """The next n rows of the activation-free sources (unit band noise, electrode, amplifier, wander),
         drawn and filtered in fixed blocks so any way of asking gives the same samples."""
-        while self._pool.shape[1] < n:
+        blocks, have = [self._pool], self._pool.shape[1]
+        while have < n:
             draws = self._rng.standard_normal((_BLOCK, 4, self.config.channels))
             band, self._zi = signal.sosfilt(self._sos, draws[:, 0], axis=0, zi=self._zi)
-            block = np.stack([band * self._unit, draws[:, 1], draws[:, 2], self._wander_run(draws[:, 3])])
-            self._pool = np.concatenate([self._pool, block], axis=1)
-        out, self._pool = self._pool[:, :n], self._pool[:, n:]
+            blocks.append(np.stack([band * self._unit, draws[:, 1], draws[:, 2], self._wander_run(draws[:, 3])]))
+            have += _BLOCK
+        pool = np.concatenate(blocks, axis=1) if len(blocks) > 1 else self._pool
+        out, self._pool = pool[:, :n], pool[:, n:]
         return out
 
     def _wander_run(self, white: np.ndarray) -> np.ndarray:
