@@ -52,6 +52,8 @@ def parse_faults(specs: tuple[str, ...]) -> tuple[WireFaults, list[tuple[str, in
 
 
 def serve(link: str | None, seed: int, activation: str, faults: tuple[str, ...], duration: float | None) -> None:
+    if seed < 0:
+        raise click.BadParameter(f"a seed must be >= 0, got {seed}", param_hint="--seed")
     act = parse_activation(activation)
     wire, electrodes = parse_faults(faults)
     try:

@@ -50,3 +50,5 @@ def test_emulate_cyton_refuses_options_of_the_can_rig_and_bad_values():
     assert out.exit_code == 2 and "[0, 1]" in out.output
     out = runner.invoke(main, ["emulate", "cyton", "--fault", "loose:9"])
     assert out.exit_code == 2 and "channel 1-8" in out.output
+    out = runner.invoke(main, ["emulate", "cyton", "--seed", "-1"])
+    assert out.exit_code == 2 and ">= 0" in out.output
