@@ -11,6 +11,7 @@ from __future__ import annotations
 import struct
 from typing import Callable
 
+import can
 from canopen.objectdictionary import ObjectDictionary, ODVariable
 from canopen.sdo.exceptions import SdoAbortedError
 
@@ -53,7 +54,11 @@ def nmt_command(port: CanPort, cmd: int | str, node: int) -> None:
     port.send(0x000, bytes((cmd, node)))
 
 
-class SdoAbort(DeviceError):
+class SdoError(DeviceError):
+    """An SDO transfer failed: the message names the node, the object and the reason."""
+
+
+class SdoAbort(SdoError):
     """The server aborted an SDO transfer: ``code``, ``index``, ``subindex`` and the meaning."""
 
     def __init__(self, code: int, index: int, subindex: int, node_id: int | None = None, action: str = ""):
@@ -65,18 +70,27 @@ class SdoAbort(DeviceError):
                          f"with 0x{code:08X}: {self.meaning}")
 
 
-class SdoTimeout(DeviceError):
-    """No (or no valid) SDO response in time."""
+class SdoTimeout(SdoError):
+    """No answer to an SDO request in time."""
+
+
+class SdoProtocolError(SdoError):
+    """The transfer completed but its data cannot be right (size or type does not match the object)."""
 
 
 _REQ = struct.Struct("<BHB4s")
+ABORT_TIMEOUT = 0x05040000  # CiA 301: SDO protocol timed out
 
 
 class SdoClient:
     """SDO client (expedited and segmented transfers) for one node over a port.
 
     ``od`` (a canopen ObjectDictionary, e.g. from the node's EDS) enables the
-    typed helpers :meth:`read` and :meth:`write`.
+    typed helpers :meth:`read` and :meth:`write`. A response is taken only if
+    it answers the request in flight (CiA 301 command specifier, index and
+    sub-index; for segments the toggle bit); anything else on 0x580 + node, such
+    as an answer that arrives after its transfer timed out, is ignored and
+    counted in :attr:`stale`.
     """
 
     def __init__(self, port: CanPort, node_id: int, timeout: float = 0.5, od: ObjectDictionary | None = None):
@@ -85,34 +99,49 @@ class SdoClient:
         self.port, self.node_id, self.timeout, self.od = port, node_id, timeout, od
         self._tx = 0x600 + node_id
         self._response: bytes | None = None
-        self._waiting = False
+        self._accept: Callable[[bytes], bool] | None = None
+        self.stale = 0  # responses ignored because they answer no request in flight
         port.subscribe(0x580 + node_id, self._on_response)
 
     def close(self) -> None:
         self.port.unsubscribe(0x580 + self.node_id, self._on_response)
 
     def _on_response(self, msg) -> None:
-        if self._waiting:
-            self._response = bytes(msg.data)
+        data = bytes(msg.data)
+        if self._accept is not None and self._response is None and len(data) == 8 and self._accept(data):
+            self._response = data
+        else:
+            self.stale += 1
 
-    def _request(self, data: bytes, index: int, sub: int, action: str) -> bytes:
+    def _error(self, cls, action: str, index: int, sub: int, reason: str) -> SdoError:
+        return cls(f"SDO {action} of 0x{index:04X}:{sub:02X} on node {self.node_id}: {reason}")
+
+    def _request(self, data: bytes, index: int, sub: int, action: str, accept: Callable[[bytes], bool]) -> bytes:
+        """Send one request and wait for the response ``accept`` takes (or an abort of this object)."""
+
+        def answers(resp: bytes) -> bool:
+            if resp[0] == 0x80:
+                return resp[1] | resp[2] << 8 == index and resp[3] == sub
+            return accept(resp)
+
         self._response = None
-        self._waiting = True
+        self._accept = answers
+        stale0 = self.stale
         try:
-            self.port.send(self._tx, data)
+            try:
+                self.port.send(self._tx, data)
+            except can.CanError as exc:
+                raise self._error(SdoError, action, index, sub, f"request not sent: {exc}") from exc
             if not self.port.wait_until(lambda: self._response is not None, self.timeout):
-                self._abort(index, sub, 0x05040000)
-                raise SdoTimeout(f"SDO {action} of 0x{index:04X}:{sub:02X}: node {self.node_id} "
-                                 f"did not answer within {self.timeout:g} s")
+                self._abort(index, sub, ABORT_TIMEOUT)
+                ignored = self.stale - stale0
+                extra = f" ({ignored} frames that answer no request in flight ignored)" if ignored else ""
+                raise self._error(SdoTimeout, action, index, sub, f"no answer within {self.timeout:g} s{extra}")
         finally:
-            self._waiting = False
+            self._accept = None
         resp = self._response
-        if len(resp) < 8:
-            raise SdoTimeout(f"SDO {action} of 0x{index:04X}:{sub:02X}: node {self.node_id} sent a "
-                             f"{len(resp)}-byte response, expected 8")
         if resp[0] == 0x80:
-            code = int.from_bytes(resp[4:8], "little")
-            raise SdoAbort(code, index, sub, self.node_id, action)
+            raise SdoAbort(int.from_bytes(resp[4:8], "little"), index, sub, self.node_id, action)
         return resp
 
     def _abort(self, index: int, sub: int, code: int) -> None:
@@ -121,72 +150,67 @@ class SdoClient:
         except Exception:
             pass  # the transfer is dead either way
 
-    def _check_echo(self, resp: bytes, index: int, sub: int, action: str) -> None:
-        if resp[1] | resp[2] << 8 != index or resp[3] != sub:
-            self._abort(index, sub, 0x08000000)
-            raise SdoTimeout(f"SDO {action} of 0x{index:04X}:{sub:02X}: node {self.node_id} answered for "
-                             f"0x{resp[1] | resp[2] << 8:04X}:{resp[3]:02X}")
+    @staticmethod
+    def _echoes(resp: bytes, index: int, sub: int) -> bool:
+        return resp[1] | resp[2] << 8 == index and resp[3] == sub
 
     def upload(self, index: int, sub: int = 0) -> bytes:
-        """Read an object's bytes (expedited or segmented, as the server chooses)."""
-        resp = self._request(_REQ.pack(0x40, index, sub, b"\0\0\0\0"), index, sub, "upload")
-        if resp[0] >> 5 != 2:
-            self._abort(index, sub, 0x05040001)
-            raise SdoTimeout(f"SDO upload of 0x{index:04X}:{sub:02X}: unexpected response {resp.hex()}")
-        self._check_echo(resp, index, sub, "upload")
+        """Read an object's bytes (expedited or segmented, as the server chooses).
+
+        An expedited answer that does not indicate its size (CiA 301: e = 1,
+        s = 0) gives all 4 data bytes; :meth:`read` trims them to the object's
+        size from the object dictionary.
+        """
+        return self._upload(index, sub)[0]
+
+    def _upload(self, index: int, sub: int) -> tuple[bytes, bool]:
+        """The object's bytes and whether the server gave their size."""
+        resp = self._request(_REQ.pack(0x40, index, sub, b"\0\0\0\0"), index, sub, "upload",
+                             lambda r: r[0] >> 5 == 2 and self._echoes(r, index, sub))
         cmd = resp[0]
         if cmd & 0x02:  # expedited
-            n = 4 - ((cmd >> 2) & 0x03) if cmd & 0x01 else 4
-            return resp[4:4 + n]
+            if not cmd & 0x01:
+                return resp[4:8], False
+            return resp[4:8 - ((cmd >> 2) & 0x03)], True
         size = int.from_bytes(resp[4:8], "little") if cmd & 0x01 else None
         data = bytearray()
         toggle = 0
         while True:
-            seg = self._request(bytes((0x60 | toggle << 4,)) + bytes(7), index, sub, "upload")
-            if seg[0] >> 5 != 0 or (seg[0] >> 4) & 1 != toggle:
-                self._abort(index, sub, 0x05030000)
-                raise SdoTimeout(f"SDO upload of 0x{index:04X}:{sub:02X}: bad segment {seg.hex()}")
+            seg = self._request(bytes((0x60 | toggle << 4,)) + bytes(7), index, sub, "upload",
+                                lambda r, t=toggle: r[0] >> 5 == 0 and (r[0] >> 4) & 1 == t)
             data += seg[1:8 - ((seg[0] >> 1) & 0x07)]
             if seg[0] & 0x01:
                 break
             toggle ^= 1
         if size is not None and len(data) != size:
-            raise SdoTimeout(f"SDO upload of 0x{index:04X}:{sub:02X}: got {len(data)} bytes, "
-                             f"the server announced {size}")
-        return bytes(data)
+            raise self._error(SdoProtocolError, "upload", index, sub,
+                              f"got {len(data)} bytes, the server announced {size}")
+        return bytes(data), size is not None
 
     def download(self, index: int, sub: int, data: bytes, segmented: bool = False) -> None:
         """Write an object's bytes (expedited up to 4 bytes unless ``segmented``, segmented beyond)."""
         data = bytes(data)
         n = len(data)
+        ack = lambda r: r[0] == 0x60 and self._echoes(r, index, sub)  # noqa: E731
         if 0 < n <= 4 and not segmented:
             cmd = 0x23 | (4 - n) << 2
-            resp = self._request(_REQ.pack(cmd, index, sub, data + bytes(4 - n)), index, sub, "download")
-            self._expect_download_ack(resp, index, sub)
+            self._request(_REQ.pack(cmd, index, sub, data + bytes(4 - n)), index, sub, "download", ack)
             return
-        resp = self._request(_REQ.pack(0x21, index, sub, n.to_bytes(4, "little")), index, sub, "download")
-        self._expect_download_ack(resp, index, sub)
+        self._request(_REQ.pack(0x21, index, sub, n.to_bytes(4, "little")), index, sub, "download", ack)
         toggle = 0
         for off in range(0, max(n, 1), 7):
             chunk = data[off:off + 7]
             last = off + 7 >= n
             cmd = toggle << 4 | (7 - len(chunk)) << 1 | int(last)
-            seg = self._request(bytes((cmd,)) + chunk + bytes(7 - len(chunk)), index, sub, "download")
-            if seg[0] >> 5 != 1 or (seg[0] >> 4) & 1 != toggle:
-                self._abort(index, sub, 0x05030000)
-                raise SdoTimeout(f"SDO download of 0x{index:04X}:{sub:02X}: bad segment answer {seg.hex()}")
+            self._request(bytes((cmd,)) + chunk + bytes(7 - len(chunk)), index, sub, "download",
+                          lambda r, t=toggle: r[0] >> 5 == 1 and (r[0] >> 4) & 1 == t)
             toggle ^= 1
-
-    def _expect_download_ack(self, resp: bytes, index: int, sub: int) -> None:
-        if resp[0] != 0x60:
-            self._abort(index, sub, 0x05040001)
-            raise SdoTimeout(f"SDO download of 0x{index:04X}:{sub:02X}: unexpected response {resp.hex()}")
-        self._check_echo(resp, index, sub, "download")
 
     # -- typed helpers (need the object dictionary) ---------------------
     def variable(self, index: int, sub: int = 0) -> ODVariable:
         if self.od is None:
-            raise DeviceError("typed SDO access needs the node's object dictionary (od=...)")
+            raise DeviceError(f"typed SDO access to 0x{index:04X}:{sub:02X} of node {self.node_id} needs the "
+                              "node's object dictionary (od=...)")
         try:
             entry = self.od[index]
             return entry if isinstance(entry, ODVariable) else entry[sub]
@@ -196,7 +220,19 @@ class SdoClient:
 
     def read(self, index: int, sub: int = 0):
         """Upload and decode with the object's EDS data type."""
-        return self.variable(index, sub).decode_raw(self.upload(index, sub))
+        var = self.variable(index, sub)
+        data, sized = self._upload(index, sub)
+        if var.fixed_size:
+            size = len(var) // 8
+            if not sized and len(data) >= size:
+                data = data[:size]  # expedited without size: the object's own size
+            if len(data) != size:
+                raise self._error(SdoProtocolError, "upload", index, sub,
+                                  f"got {len(data)} bytes, {var.name} is {size}")
+        try:
+            return var.decode_raw(data)
+        except (ValueError, TypeError, struct.error, UnicodeDecodeError) as exc:
+            raise self._error(SdoProtocolError, "upload", index, sub, f"cannot decode {data.hex()}: {exc}") from None
 
     def write(self, index: int, sub: int, value) -> None:
         """Encode with the object's EDS data type and download."""
@@ -204,7 +240,8 @@ class SdoClient:
         try:
             data = var.encode_raw(value)
         except (ValueError, TypeError, struct.error) as exc:
-            raise ValueError(f"value {value!r} does not fit 0x{index:04X}:{sub:02X} {var.name}: {exc}") from None
+            raise ValueError(f"value {value!r} does not fit 0x{index:04X}:{sub:02X} {var.name} of node "
+                             f"{self.node_id}: {exc}") from None
         self.download(index, sub, data)
 
 
