@@ -24,6 +24,7 @@ from hicdev.devices import DeviceError, DeviceEvent
 from hicdev.drivers.canopen import (NMT_STATE_NAMES, EmcyConsumer, HeartbeatConsumer, SdoClient, emcy_text,
                                     nmt_command)
 from hicdev.specs import spec_path
+from hicdev.specs.copley_units import to_drive
 from hicdev.wire.port import CanPort
 
 EDS_NAME = "copley_thrusttube.eds"
@@ -81,8 +82,11 @@ class CiA402Drive:
     """One CiA 402 axis (a Copley amplifier) on a shared :class:`CanPort`; implements ``devices.Axis``.
 
     ``counts_per_m`` may be negative to flip the axis. ``following_error_m``
-    and ``quick_stop_decel`` (m/s^2) are written to 0x6065 and 0x6085;
-    ``quick_stop_option`` to 0x605A (2: ramp, then switch on disabled).
+    is written to 0x6065; ``quick_stop_option`` to 0x605A (2: ramp, then
+    switch on disabled); ``quick_stop_decel`` (m/s^2) to the ramp that option
+    uses (CiA 402: 0x6085 quick-stop deceleration for 2 and 6, 0x6084 profile
+    deceleration for 1 and 5; 0x6085 is always written), in Copley's units
+    (:mod:`hicdev.specs.copley_units`).
     """
 
     # Every object this driver touches and how: the EDS test checks these against the EDS,
@@ -91,7 +95,7 @@ class CiA402Drive:
         (0x1000, 0): "r", (0x1001, 0): "r", (0x2183, 0): "r", (0x6041, 0): "r", (0x6061, 0): "r",
         (0x6064, 0): "r",
         (0x2300, 0): "w", (0x6060, 0): "w", (0x1006, 0): "w", (0x1017, 0): "w", (0x605A, 0): "w",
-        (0x6065, 0): "w", (0x6085, 0): "w", (0x6040, 0): "w", (0x607D, 1): "w", (0x607D, 2): "w",
+        (0x6065, 0): "w", (0x6084, 0): "w", (0x6085, 0): "w", (0x607A, 0): "w", (0x6040, 0): "w", (0x607D, 1): "w", (0x607D, 2): "w",
         (0x1016, 1): "w",
         (0x1400, 1): "w", (0x1400, 2): "w", (0x1800, 1): "w", (0x1800, 2): "w",
         (0x1401, 1): "w", (0x1801, 1): "w",
@@ -129,6 +133,8 @@ class CiA402Drive:
             raise ValueError(f"{name}: heartbeat {heartbeat_ms} ms is outside 0..65535 ms")
         if not following_error_m > 0 or not quick_stop_decel > 0:
             raise ValueError(f"{name}: following_error_m and quick_stop_decel must be > 0")
+        if not 0 <= quick_stop_option <= 8:
+            raise ValueError(f"{name}: quick stop option {quick_stop_option} is not a CiA 402 option (0..8)")
         self.port = port
         self.node_id = node_id
         self.name = name
@@ -252,7 +258,10 @@ class CiA402Drive:
             self._write(0x1016, 1, (self.master_node_id << 16) | self.master_timeout_ms)
         self._write(0x605A, 0, self.quick_stop_option)
         self._write(0x6065, 0, min(0xFFFFFFFE, round(abs(self.following_error_m * self.counts_per_m))))
-        self._write(0x6085, 0, min(0xFFFFFFFF, round(abs(self.quick_stop_decel * self.counts_per_m))))
+        decel = min(0xFFFFFFFF, to_drive("acceleration", self.quick_stop_decel, abs(self.counts_per_m)))
+        self._write(0x6085, 0, decel)
+        if self.quick_stop_option in (1, 5):  # these ramp on the profile deceleration (CiA 402)
+            self._write(0x6084, 0, decel)
         if self.position_limits is not None:
             lo, hi = sorted(round(x * self.counts_per_m) for x in self.position_limits)
             self._write(0x607D, 1, lo)
@@ -363,8 +372,6 @@ class CiA402Drive:
         if not sw & SW_REMOTE:
             raise DeviceError(f"{self.name}: cannot enable: remote bit 9 of statusword 0x{sw:04X} is clear, the "
                               "drive ignores the controlword (Copley desired state 0x2300 is not 30: call configure())")
-        self._target_counts = self._read(0x6064)  # hold where the cart is
-        self._position = self._target_counts * self._inv_cpm  # so a controller starts from here, not 0
         if state == "QUICK STOP ACTIVE":
             state = self._transition(CW_DISABLE_VOLTAGE, ("SWITCH ON DISABLED",), "enable (leave quick stop)")
         if state == "NOT READY TO SWITCH ON":
@@ -374,7 +381,19 @@ class CiA402Drive:
             state = self._transition(CW_SHUTDOWN, ("READY TO SWITCH ON",), "enable: shutdown")
         if state == "READY TO SWITCH ON":
             state = self._transition(CW_SWITCH_ON, ("SWITCHED ON",), "enable: switch on")
+        self._hold_here()
         self._transition(CW_ENABLE_OPERATION, ("OPERATION ENABLED",), "enable: enable operation")
+
+    def _hold_here(self) -> None:
+        """Target := actual position, in the drive (0x607A) and here, before the motor is enabled.
+
+        In cyclic synchronous position the drive follows 0x607A from the first
+        SYNC after enable operation; whatever an earlier session left there
+        would otherwise be a step.
+        """
+        self._target_counts = self._read(0x6064)
+        self._write(0x607A, 0, self._target_counts)
+        self._position = self._target_counts * self._inv_cpm  # so a controller starts from here, not 0
 
     def _left_not_ready(self) -> bool:
         self.read_statusword()

@@ -15,8 +15,9 @@ the node does, as a real Copley drive does it:
   feed-forward; quick stop per 0x605A; following-error and I2t faults with
   EMCY and Copley's latched fault bits (0x2183).
 
-Units on the wire are the drive's: positions in encoder counts, velocity in
-counts/s, deceleration in counts/s^2, current in 0.01 A.
+Units on the wire are the drive's (:mod:`hicdev.specs.copley_units`, from
+Copley's CML): positions in encoder counts, velocity in 0.1 counts/s,
+decelerations in 10 counts/s^2, current in 0.01 A.
 
 Hot path (``sync_latch``/``advance``/``sync_publish``): the values a PDO maps
 live in attributes; the SDO server reads them lazily through getters, so
@@ -36,6 +37,7 @@ from canopen.objectdictionary import ODArray, ODRecord, ODVariable, datatypes
 from hicdev.emulators.node import SyncedNode
 from hicdev.models.cart import CartAxis
 from hicdev.specs import spec_path
+from hicdev.specs.copley_units import COUNTS_PER_UNIT, from_drive
 
 EDS_NAME = "copley_thrusttube.eds"
 
@@ -195,6 +197,7 @@ class CopleyDriveNode(SyncedNode):
         self.node_id = int(node_id)
         self.cart = cart
         self._cpm = float(counts_per_m)
+        self._vel_scale = self._cpm / COUNTS_PER_UNIT["velocity"]  # m/s -> 0.1 counts/s
         self._loop_rate = float(loop_rate)
         wn = 2.0 * math.pi * bandwidth_hz
         self.kp = cart.mass * wn * wn if kp is None else float(kp)
@@ -239,6 +242,7 @@ class CopleyDriveNode(SyncedNode):
             (0x6040, 0): self._on_controlword, (0x607A, 0): self._set_rx_target,
             (0x6060, 0): self._set_mode, (0x2300, 0): self._set_desired_state,
             (0x6065, 0): self._cfg_changed, (0x605A, 0): self._cfg_changed, (0x6085, 0): self._cfg_changed,
+            (0x6084, 0): self._cfg_changed,
             (0x607D, 1): self._cfg_changed, (0x607D, 2): self._cfg_changed,
             (0x1006, 0): self._set_cycle_period, (0x1017, 0): self._set_heartbeat,
             (0x1016, 1): self._set_consumer,
@@ -513,8 +517,9 @@ class CopleyDriveNode(SyncedNode):
     def _cfg_changed(self, _value) -> None:
         self._fe_window = self._value(0x6065)
         self._qs_option = self._value(0x605A)
-        decel = self._value(0x6085) / abs(self._cpm)
-        self._qs_decel = decel if decel > 0 else self.cart.force_limit / self.cart.mass
+        cpm, full = abs(self._cpm), self.cart.force_limit / self.cart.mass
+        self._qs_decel = from_drive("acceleration", self._value(0x6085), cpm) or full
+        self._profile_decel = from_drive("acceleration", self._value(0x6084), cpm) or full
         self._limit_lo, self._limit_hi = self._value(0x607D, 1), self._value(0x607D, 2)
 
     def _set_cycle_period(self, value) -> None:
@@ -665,9 +670,10 @@ class CopleyDriveNode(SyncedNode):
     def _go(self, state: int) -> None:
         """Enter ``state``; the motor follows: only operation enabled and quick stop drive it."""
         if state == OP_ENABLED and self._state != OP_ENABLED:
+            # Hold here until the next SYNC latches 0x607A, which keeps whatever
+            # it holds: setting it to the actual position first is the master's job.
             x = self.cart.position
             self._demand = self._x_prev = self._x_target = x
-            self._rx_target = round(x * self._cpm)
             self._motor = 1
         elif state not in (OP_ENABLED, QUICK_STOP):
             self._motor = 0
@@ -712,7 +718,14 @@ class CopleyDriveNode(SyncedNode):
             self._go(SWITCH_ON_DISABLED)  # disable drive function: coast
             return
         self._ramp_v = self.cart.velocity
-        self._ramp_a = self._qs_decel if opt in (1, 2, 5, 6) else self.cart.force_limit / self.cart.mass
+        # CiA 402 0x605A: 1/5 slow-down ramp (0x6084), 2/6 quick-stop ramp (0x6085), 3/7 current limit,
+        # 4/8 voltage limit (here also the force limit: the emulated amplifier has no voltage model).
+        if opt in (1, 5):
+            self._ramp_a = self._profile_decel
+        elif opt in (2, 6):
+            self._ramp_a = self._qs_decel
+        else:
+            self._ramp_a = self.cart.force_limit / self.cart.mass
         self._x_target = self._demand
         self._motor = 2
         self._go(QUICK_STOP)
@@ -878,7 +891,7 @@ class CopleyDriveNode(SyncedNode):
         cart = self.cart
         pos = round(cart.position * cpm)
         self._pos_counts = pos
-        self._vel_counts = round(cart.velocity * cpm)
+        self._vel_counts = round(cart.velocity * self._vel_scale)
         demand = round(self._demand * cpm)
         self._demand_counts = demand
         fe = demand - pos
