@@ -75,10 +75,20 @@ FAULTS: dict[int, tuple[int, int, str]] = {
     0x7305: (0x080, 0x80, "encoder"),
 }
 OVERCURRENT_TIME = 0.050  # s at the force limit before the I2t fault
+
+# Errors that are no faults: they last while their cause does. EMCY code -> error register (0x1001)
+# bits, CiA 301: bit 0 generic (set with any other), bit 4 communication (0x81xx, 0x82xx);
+# 0x6320 (device software class) has no bit of its own. One EMCY when the error starts, EMCY 0x0000
+# with the remaining register when it ends (CiA 301 emergency object: error free / error occurred).
+ERR_GENERIC, ERR_COMMUNICATION = 0x01, 0x10
+LASTING_ERRORS = {0x8130: ERR_GENERIC | ERR_COMMUNICATION, 0x8210: ERR_GENERIC | ERR_COMMUNICATION,
+                  0x6320: ERR_GENERIC}
+SDO_SERVER_TIMEOUT = 1.0  # s with no request before a segmented transfer is aborted (assumed)
 STANDSTILL = 0.002  # m/s: a quick-stop ramp ends when the cart is this slow
 
 # SDO abort codes (CiA 301).
 ABORT_TOGGLE = 0x05030000
+ABORT_TIMEOUT = 0x05040000
 ABORT_COMMAND = 0x05040001
 ABORT_UNSUPPORTED = 0x06010000
 ABORT_WRITE_ONLY = 0x06010001
@@ -94,7 +104,7 @@ ABORT_TOO_HIGH = 0x06090031
 ABORT_TOO_LOW = 0x06090032
 ABORT_DEVICE_STATE = 0x08000022
 
-PDO_INVALID = 0x80000000
+PDO_INVALID = 0x80000000  # COB-ID bit 31: the PDO (or the EMCY, 0x1014) does not exist
 _HDR = struct.Struct("<BHB")          # SDO command, index, subindex
 _ABORT = struct.Struct("<BHBL")
 _INIT_UP = struct.Struct("<BHBL")     # segmented upload initiate: size
@@ -213,6 +223,7 @@ class CopleyDriveNode(SyncedNode):
         self._cons_node, self._cons_time, self._cons_last = 0, 0.0, None  # heartbeat consumer (0x1016)
         self._next_hb = math.inf
         self._xfer: tuple | None = None  # SDO transfer in progress
+        self._xfer_time = 0.0            # when its last request came (node clock)
         self._rx: dict[int, Callable[[bytes], None]] = {}
         self._rpdos: list[_Rpdo] = []
         self._sync_tpdos: list[_Tpdo] = []
@@ -245,8 +256,10 @@ class CopleyDriveNode(SyncedNode):
             (0x6084, 0): self._cfg_changed,
             (0x607D, 1): self._cfg_changed, (0x607D, 2): self._cfg_changed,
             (0x1006, 0): self._set_cycle_period, (0x1017, 0): self._set_heartbeat,
-            (0x1016, 1): self._set_consumer,
+            (0x1016, 1): self._set_consumer, (0x1014, 0): self._set_emcy_cob,
+            (0x1003, 0): self._clear_error_history,
         }
+        self._history = [self._store[(0x1003, k)] for k in range(1, 255) if (0x1003, k) in self._store]
         for index, sub in self._store:
             if 0x1400 <= index < 0x1600 or 0x1800 <= index < 0x1A00:
                 self._hooks[(index, sub)] = self._pdo_comm_hook(index, sub)
@@ -292,6 +305,8 @@ class CopleyDriveNode(SyncedNode):
         self._mode = self._mode_display = self._value(0x6060)
         self._desired = self._value(0x2300)
         self._latched = 0
+        self._fault_register = 0  # error register bits of the latched fault
+        self._errors: dict[int, int] = {}  # lasting errors (LASTING_ERRORS) now active
         self._error_register = 0
         self._current = 0
         self._state = NOT_READY
@@ -309,12 +324,15 @@ class CopleyDriveNode(SyncedNode):
         self._load_defaults(0x1000, 0x1FFF)
         self._apply_comm()
         self._xfer = None
+        self._errors.clear()  # communication errors start over with communication
+        self._update_error_register()
         self._nmt = NMT_PREOP
         self._set_heartbeat(None)
         if self._powered:
             self.send(0x700 + self.node_id, b"\x00")
 
     def _apply_comm(self) -> None:
+        self._emcy_cob = self._value(0x1014)
         self._period_s = self._value(0x1006) * 1e-6
         self._hb_s = self._value(0x1017) * 1e-3
         self._set_consumer(self._value(0x1016, 1), rebuild=False)
@@ -326,15 +344,19 @@ class CopleyDriveNode(SyncedNode):
         self._cons_time = (value & 0xFFFF) * 1e-3 if self._cons_node else 0.0
         self._cons_last = None  # monitoring starts with the first heartbeat seen
         if rebuild:
+            if not self._cons_node:
+                self._clear_error(0x8130)  # nobody is watched any more
             self._rebuild_rx()
 
     def _on_consumer_heartbeat(self, data: bytes) -> None:
         self._cons_last = self._now
+        if self._errors:
+            self._clear_error(0x8130)  # the heartbeat is back
 
     def _consumer_timeout(self) -> None:
         """The controller went silent (CiA 301 heartbeat event, 0x1029 default): brake, then pre-operational."""
         self._cons_last = None
-        self._emcy(0x8130)  # life guard / heartbeat error
+        self._raise_error(0x8130)  # life guard / heartbeat error
         if self._state == OP_ENABLED:
             self._start_quick_stop()
         if self._nmt == NMT_OPERATIONAL:
@@ -381,8 +403,10 @@ class CopleyDriveNode(SyncedNode):
         if self._nmt != NMT_OPERATIONAL:
             return
         if len(data) < rp.size:
-            self._emcy(0x8210)  # PDO not processed due to length error
+            self._raise_error(0x8210)  # PDO not processed due to length error
             return
+        if self._errors:
+            self._clear_error(0x8210)  # a PDO of the right length again
         if rp.synchronous:
             rp.pending = bytes(data)
             return
@@ -397,6 +421,7 @@ class CopleyDriveNode(SyncedNode):
             self._update_feedback()  # the encoder is live between SYNCs too (the cart may be pushed)
         if len(data) < 8:
             data = bytes(data) + bytes(8 - len(data))
+        self._xfer_time = self._now
         cmd = data[0]
         ccs = cmd >> 5
         index, sub = data[1] | data[2] << 8, data[3]
@@ -646,7 +671,10 @@ class CopleyDriveNode(SyncedNode):
             try:
                 self.write_object(obj, obj.encode(value))
             except _Abort:  # a PDO has no answer: report it as an EMCY
-                self._emcy(0x6320)  # parameter error
+                self._raise_error(0x6320)  # parameter error
+                return
+            if self._errors:
+                self._clear_error(0x6320)  # a value taken again
 
         if (obj.index, obj.sub) == (0x6040, 0):
             return self._on_controlword  # hot: no wrapper
@@ -735,7 +763,8 @@ class CopleyDriveNode(SyncedNode):
             return
         bit, reg, _ = FAULTS[code]
         self._latched |= bit
-        self._error_register |= reg | 0x01
+        self._fault_register |= reg | ERR_GENERIC
+        self._update_error_register()
         self._go(FAULT_REACTION)  # the reaction is "motor off": done at once
         self._emcy(code)
         self._go(FAULT)
@@ -749,13 +778,64 @@ class CopleyDriveNode(SyncedNode):
 
     def _fault_reset(self) -> None:
         self._latched = 0
-        self._error_register = 0
+        self._fault_register = 0
+        self._update_error_register()  # lasting errors keep their bits
         self._go(SWITCH_ON_DISABLED)
         self._emcy(0x0000)
 
+    def _raise_error(self, code: int) -> None:
+        """A lasting error starts: its error register bits, one EMCY (none again while it lasts)."""
+        if code in self._errors:
+            return
+        self._errors[code] = LASTING_ERRORS[code]
+        self._update_error_register()
+        self._emcy(code)
+
+    def _clear_error(self, code: int) -> None:
+        """A lasting error ends: EMCY 0x0000 with the error register that remains."""
+        if self._errors.pop(code, None) is None:
+            return
+        self._update_error_register()
+        self._emcy(0x0000)
+
+    def _update_error_register(self) -> None:
+        reg = self._fault_register
+        for bits in self._errors.values():
+            reg |= bits
+        self._error_register = reg
+
     def _emcy(self, code: int) -> None:
-        if self._powered and self._nmt in (NMT_PREOP, NMT_OPERATIONAL):
-            self.send(0x080 + self.node_id, _EMCY.pack(code, self._error_register, self._latched))
+        """Send an EMCY on 0x1014's COB-ID (none while its bit 31 is set); errors go into 0x1003."""
+        if code:
+            self._log_error(code)
+        cob = self._emcy_cob
+        if self._powered and self._nmt in (NMT_PREOP, NMT_OPERATIONAL) and not cob & PDO_INVALID:
+            self.send(cob & 0x7FF, _EMCY.pack(code, self._error_register, self._latched))
+
+    def _log_error(self, code: int) -> None:
+        """0x1003 pre-defined error field: newest at sub 1, the count in sub 0 (CiA 301)."""
+        history = self._history
+        if not history:
+            return
+        for k in range(len(history) - 1, 0, -1):
+            history[k].value = history[k - 1].value
+        history[0].value = code  # bits 16-31, manufacturer-specific information: none
+        count = self._store[(0x1003, 0)]
+        count.value = min(count.value + 1, len(history))
+
+    def _clear_error_history(self, value) -> None:
+        if value != 0:
+            raise _Abort(ABORT_RANGE)  # CiA 301: only 0 may be written, and it clears the field
+        for obj in self._history:
+            obj.value = 0
+
+    def _set_emcy_cob(self, value) -> None:
+        if value & 0x60000000:
+            raise _Abort(ABORT_RANGE)  # no 29-bit EMCY; bit 30 is reserved
+        old = self._emcy_cob
+        if not old & PDO_INVALID and not value & PDO_INVALID and (old ^ value) & 0x7FF:
+            raise _Abort(ABORT_RANGE)  # CiA 301: the CAN-ID changes only while the EMCY is invalid
+        self._emcy_cob = value
 
     def _update_status(self) -> None:
         st = self._state
@@ -921,6 +1001,9 @@ class CopleyDriveNode(SyncedNode):
         self._now = now
         if not self._powered:
             return
+        if self._xfer is not None and now - self._xfer_time > SDO_SERVER_TIMEOUT:
+            obj, self._xfer = self._xfer[1], None  # the client went quiet in mid transfer
+            self.send(0x580 + self.node_id, _ABORT.pack(0x80, obj.index, obj.sub, ABORT_TIMEOUT))
         if self._cons_last is not None and now - self._cons_last > self._cons_time:
             self._consumer_timeout()
         if now >= self._next_hb:
