@@ -125,3 +125,12 @@ def test_second_session_does_not_move_the_cart_when_it_enables(wire):
     assert abs(b.node.position - before) < 20e-6, (before, b.node.position)
     assert second.position == pytest.approx(before, abs=20e-6)
     second.close()
+
+
+def test_options_1_and_5_get_the_ramp_in_profile_deceleration(wire):
+    b = Bench(wire, quick_stop_option=1, quick_stop_decel=7.5)
+    b.up()
+    assert b.sdo.read(0x605A) == 1
+    assert b.sdo.read(0x6084) == b.sdo.read(0x6085) == 750_000  # 7.5 m/s^2 in 10 counts/s^2
+    with pytest.raises(ValueError, match="quick stop option 9"):
+        CiA402Drive(b.port, 5, "x1", quick_stop_option=9)

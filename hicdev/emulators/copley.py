@@ -75,6 +75,7 @@ FAULTS: dict[int, tuple[int, int, str]] = {
     0x7305: (0x080, 0x80, "encoder"),
 }
 OVERCURRENT_TIME = 0.050  # s at the force limit before the I2t fault
+STANDSTILL = 0.002  # m/s: a quick-stop ramp ends when the cart is this slow
 
 # Errors that are no faults: they last while their cause does. EMCY code -> error register (0x1001)
 # bits, CiA 301: bit 0 generic (set with any other), bit 4 communication (0x81xx, 0x82xx);
@@ -84,7 +85,6 @@ ERR_GENERIC, ERR_COMMUNICATION = 0x01, 0x10
 LASTING_ERRORS = {0x8130: ERR_GENERIC | ERR_COMMUNICATION, 0x8210: ERR_GENERIC | ERR_COMMUNICATION,
                   0x6320: ERR_GENERIC}
 SDO_SERVER_TIMEOUT = 1.0  # s with no request before a segmented transfer is aborted (assumed)
-STANDSTILL = 0.002  # m/s: a quick-stop ramp ends when the cart is this slow
 
 # SDO abort codes (CiA 301).
 ABORT_TOGGLE = 0x05030000
