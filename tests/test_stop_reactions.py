@@ -122,3 +122,49 @@ def test_the_estop_brakes_on_the_ramp():
         assert_ramped_then_disabled(m)
     finally:
         m.close()
+
+
+# -- the drive's own events ------------------------------------------------------
+def assert_disabled_at_once(m: Moving):
+    rows = m.after()
+    assert rows[0][2] == "SWITCH ON DISABLED" or rows[0][2] == "FAULT", rows[0]  # off in the cycle of the stop
+    assert m.sess.safety.stop.reaction == "disable"
+    # Unpowered, the cart coasts on its viscous friction only: far from the ramp's deceleration.
+    v = [abs(r[1]) for r in rows[:10]]
+    assert v[-1] > 0.5 * V_START, v
+
+
+def test_a_drive_fault_disables_at_once():
+    m = Moving()
+    try:
+        m.sim.drives[0].inject_fault(0x2310)  # I2t over-current: the drive cannot be trusted to brake
+        m.sess.loop.run(0.05)
+        assert m.sess.safety.stop.cause == "device" and "2310" in m.sess.safety.stop.message
+        assert_disabled_at_once(m)
+    finally:
+        m.close()
+
+
+def test_a_drive_warning_emcy_brakes_on_the_ramp():
+    """A PDO length error (EMCY 0x8210, CiA 301 protocol error class): the drive can still brake."""
+    m = Moving()
+    try:
+        rogue = m.sess.rig.port
+        rogue.send(0x205, b"\x0f\x00")  # a 2-byte RPDO1 to x1: the drive answers EMCY 0x8210
+        m.run_until_disabled()
+        assert m.sess.safety.stop.cause == "device" and "8210" in m.sess.safety.stop.message
+        assert_ramped_then_disabled(m)
+    finally:
+        m.close()
+
+
+def test_a_drive_that_is_gone_disables_at_once():
+    m = Moving()
+    try:
+        m.sim.drives[1].power_off()  # x2 vanishes: no TPDO, no heartbeat
+        m.sess.loop.run(0.05)
+        assert m.sess.safety.stop.reaction == "disable"
+        assert m.sim.drives[0].state == "SWITCH ON DISABLED"
+        assert_disabled_at_once(m)
+    finally:
+        m.close()

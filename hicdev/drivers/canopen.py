@@ -31,6 +31,14 @@ EMCY_TEXT = {
 }
 
 
+def emcy_is_warning(code: int) -> bool:
+    """True for an EMCY whose cause leaves the drive able to brake: communication (0x81xx), protocol
+    (0x82xx, e.g. a PDO length error) and device software (0x6xxx, e.g. a parameter error), CiA 301's
+    error code classes. Current, voltage, temperature, hardware, encoder (0x73xx) and control (0x86xx,
+    following error) EMCYs are the drive's own faults."""
+    return code >> 8 in (0x81, 0x82) or code >> 12 == 0x6
+
+
 def emcy_text(code: int) -> str:
     """Meaning of an EMCY error code (CiA 301/402 generic codes; else its class)."""
     if code in EMCY_TEXT:

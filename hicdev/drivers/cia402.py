@@ -21,8 +21,8 @@ from typing import Callable
 import canopen
 
 from hicdev.devices import DeviceError, DeviceEvent
-from hicdev.drivers.canopen import (NMT_STATE_NAMES, EmcyConsumer, HeartbeatConsumer, SdoClient, emcy_text,
-                                    nmt_command)
+from hicdev.drivers.canopen import (NMT_STATE_NAMES, EmcyConsumer, HeartbeatConsumer, SdoClient, emcy_is_warning,
+                                    emcy_text, nmt_command)
 from hicdev.specs import spec_path
 from hicdev.specs.copley_units import to_drive
 from hicdev.wire.port import CanPort
@@ -182,9 +182,10 @@ class CiA402Drive:
         self.last_emcy: tuple[int, int, bytes] | None = None
 
     # ------------------------------------------------------------------ events
-    def _emit(self, kind: str, message: str, critical: bool = True, **data) -> None:
+    def _emit(self, kind: str, message: str, critical: bool = True, disable_now: bool = False, **data) -> None:
+        """Report upward; ``disable_now`` for a drive that cannot be trusted to brake, or is gone."""
         if self.events is not None:
-            self.events(DeviceEvent(self.name, kind, message, self.port.now(), data, critical))
+            self.events(DeviceEvent(self.name, kind, message, self.port.now(), data, critical, disable_now))
 
     def _on_heartbeat(self, state: int, now: float) -> None:
         if self._hb_lost:
@@ -193,22 +194,25 @@ class CiA402Drive:
                        critical=False)
         if state == 0x00:
             if self._configured:
-                self._emit("state", f"node {self.node_id} booted again: its configuration is lost", node=self.node_id)
+                self._emit("state", f"node {self.node_id} booted again: its configuration is lost",
+                           disable_now=True, node=self.node_id)
             self._configured = self._started = self._seen_operational = False
         elif state == 0x05:
             self._seen_operational = self._started
         elif self._seen_operational:  # not a heartbeat still in flight from before our NMT start
             self._started = self._seen_operational = False
             self._emit("state", f"node {self.node_id} left NMT operational "
-                                f"({NMT_STATE_NAMES.get(state, hex(state))})", node=self.node_id)
+                                f"({NMT_STATE_NAMES.get(state, hex(state))})", disable_now=True, node=self.node_id)
 
     def _on_emcy(self, code: int, reg: int, manuf: bytes) -> None:
         self.last_emcy = (code, reg, manuf)
         if code == 0:
             self._emit("emcy", "EMCY 0x0000: error reset", critical=False, code=0, register=reg)
         else:
-            self._emit("emcy", f"EMCY 0x{code:04X} ({emcy_text(code)}), error register 0x{reg:02X}",
-                       code=code, register=reg, manufacturer=manuf.hex())
+            warning = emcy_is_warning(code)
+            self._emit("emcy", f"EMCY 0x{code:04X} ({emcy_text(code)}), error register 0x{reg:02X}"
+                       + (" (a warning: the drive can still brake)" if warning else ""),
+                       disable_now=not warning, code=code, register=reg, manufacturer=manuf.hex())
 
     def _on_tpdo(self, msg) -> None:
         data = msg.data
@@ -473,7 +477,8 @@ class CiA402Drive:
         self._statusword = sw
         self._state = _STATE_BY_BITS[sw & 0x7F]
         if sw & SW_FAULT and not old & SW_FAULT:
-            self._emit("fault", f"drive entered {self._state} (statusword 0x{sw:04X})", statusword=sw)
+            self._emit("fault", f"drive entered {self._state} (statusword 0x{sw:04X})", disable_now=True,
+                       statusword=sw)
 
     def check_heartbeat(self) -> bool:
         """True if the drive's heartbeat is alive (or not supervised); reports a loss once."""
@@ -495,7 +500,7 @@ class CiA402Drive:
         self._hb_lost = True
         silent = self.port.now() - self._hb.last_time
         self._emit("heartbeat_lost", f"no heartbeat from node {self.node_id} for {silent * 1e3:.0f} ms "
-                                     f"(period {self.heartbeat_ms} ms)", silent_s=silent)
+                                     f"(period {self.heartbeat_ms} ms)", disable_now=True, silent_s=silent)
 
     # ------------------------------------------------------------------ properties
     @property
