@@ -212,3 +212,26 @@ def test_each_record_drives_driver_and_emulator_to_the_frames_of_its_commit(name
     counters = [spec.SAMPLE.unpack(d)[3] for i, d, r in frames if r and i == ids["forces"]][-3:]
     steps = [(b - a) & 0xFFFF for a, b in zip(counters, counters[1:])]
     assert all(s in ((7, 8) if ids["counter"] == "samples" else (1,)) for s in steps), steps
+
+
+def test_a_session_on_the_default_rig_records_sample_counters_and_no_frame_gap(tmp_path):
+    """Acceptance of issue 9: counters advance per sensor sample (1000 / 128.5 = 7.78 per 1 ms frame)."""
+    import numpy as np
+
+    from hicdev.config import load_rig
+    from hicdev.recording import read_recording
+    from hicdev.session import run_admittance
+    from rigtools import RIG
+
+    out = tmp_path / "run.mcap"
+    sess = run_admittance(load_rig(RIG), 2.0, lockstep=True, seed=1, out=out)
+    assert not sess.safety.stopped and sess.loop.stats.cycles == 2000
+    rec = read_recording(out)
+    f = rec.frames
+    forces = [bytes(d) for i, d in zip(f.id, f.data) if i == 0x601]
+    counters = np.array([spec.SAMPLE.unpack(d)[3] for d in forces])
+    steps = np.diff(counters) & 0xFFFF
+    assert len(forces) == 2000 and set(steps.tolist()) == {7, 8}
+    assert steps.mean() == pytest.approx(1e-3 / 128.5e-6, abs=0.01)
+    kinds = [e["kind"] for e in rec.events]
+    assert "device.tared" in kinds and not any("frame_gap" in k for k in kinds)
