@@ -2,21 +2,56 @@
 
 from __future__ import annotations
 
+import difflib
 import json
+import math
 import sys
 import threading
 
 import click
 
 from hicdev.config import ConfigError, load_rig
+from hicdev.console import EXIT_CODES_HELP, EXIT_FAILURE, EXIT_SAFETY_STOP
+
+RIG_HELP = "rig file (TOML): a path, or a packaged rig's name (hicdev rigs)"
 
 
 def _load(rig: str, bus: str | None):
+    from hicdev.rigfiles import resolve_rig
+
     try:
-        cfg = load_rig(rig)
+        cfg = load_rig(resolve_rig(rig))
         return cfg.with_bus(bus) if bus else cfg
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from None
+
+
+def _check_duration(duration: float | None) -> None:
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise click.ClickException(f"--duration: must be a finite number of seconds > 0, got {duration}")
+
+
+class _Group(click.Group):
+    """A command group whose unknown subcommands get a "did you mean"; bad usage exits 1, as any failure."""
+
+    def resolve_command(self, ctx, args):
+        name = args[0] if args else ""
+        if name and not name.startswith("-") and self.get_command(ctx, name) is None:
+            close = difflib.get_close_matches(name, self.list_commands(ctx), n=3, cutoff=0.5)
+            hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+            ctx.fail(f"No such command {name!r}.{hint}")
+        return super().resolve_command(ctx, args)
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except click.UsageError as exc:  # one exit code for every failure outside a safety stop
+            exc.exit_code = EXIT_FAILURE
+            raise
+
+    def group(self, *args, **kwargs):
+        kwargs.setdefault("cls", _Group)
+        return super().group(*args, **kwargs)
 
 
 def _estop_key_thread(safety) -> None:
@@ -45,7 +80,7 @@ def _estop_key_thread(safety) -> None:
     threading.Thread(target=read_keys, daemon=True, name="hicdev-estop-key").start()
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]}, epilog=EXIT_CODES_HELP)
 @click.version_option(package_name="hicdev")
 def main() -> None:
     """hicdev: hardware-in-the-loop devices for physical human-robot interaction.
@@ -55,11 +90,11 @@ def main() -> None:
     """
 
 
-@main.command()
+@main.command(epilog="Exit status: 0 stopped by Ctrl-C, SIGTERM or --duration; 1 a failure (bad input, a bus "
+                     "that cannot be opened or went away).")
 @click.argument("rig_kind", type=click.Choice(["linear-axes"]))
-@click.option("--rig", "rig_file", default="rigs/linear-axes.toml", show_default=True,
-              type=click.Path(exists=True, dir_okay=False),
-              help="rig file (TOML) describing node ids and the emulated physics")
+@click.option("--rig", "rig_file", default="linear-axes", show_default=True,
+              help=RIG_HELP + "; node ids and the emulated physics")
 @click.option("--bus", help="bus to serve on, overriding the rig file (e.g. socketcan:vcan0, remote:ws://127.0.0.1:54701/)")
 @click.option("--lockstep", is_flag=True, help="advance the simulation only on SYNC, timers on simulated time")
 @click.option("--duration", type=float, default=None, help="stop after this many wall seconds (default: until Ctrl-C)")
@@ -76,17 +111,20 @@ def emulate(rig_kind: str, rig_file: str, bus: str | None, lockstep: bool, durat
     With --instructions, a protocol run in another process (`hicdev run PROTOCOL`
     with a rig file naming that participant_link) tells the emulated participant
     what to do; in lockstep each instruction takes effect at the same cycle as in
-    a one-process run.
+    a one-process run. Ctrl-C (SIGINT, also for a job started with '&') and
+    SIGTERM stop it the same way, with the same summary.
     """
+    import signal
     import time
 
     from hicdev.rig import EmulatedRig
     from hicdev.wire.participant_link import LinkError, parse_address
 
+    _check_duration(duration)
     cfg = _load(rig_file, bus)
     if seed is not None:
         if seed < 0:
-            raise click.BadParameter(f"a seed must be >= 0, got {seed}", param_hint="--seed")
+            raise click.ClickException(f"--seed: a seed must be >= 0, got {seed}")
         cfg = cfg.model_copy(update={"emulator": cfg.emulator.model_copy(update={"seed": seed})})
     if instructions is not None:
         try:
@@ -103,92 +141,161 @@ def emulate(rig_kind: str, rig_file: str, bus: str | None, lockstep: bool, durat
     hears = f", instructions on {instructions}" if instructions else ""
     click.echo(f"emulating {cfg.rig.name} on {cfg.rig.bus}: drives {ids}, JR3 node {cfg.jr3.node_id}"
                f"{hears}, seed {cfg.emulator.seed}{' (lockstep)' if lockstep else ''}; Ctrl-C to stop", err=True)
+    stop: list[str] = []
+    # Installed explicitly: bash starts a background job ('&') with SIGINT ignored, and SIGTERM
+    # should end the emulator as Ctrl-C does, with its summary.
+    old = {sig: signal.signal(sig, lambda signum, frame: stop.append(signal.Signals(signum).name))
+           for sig in (signal.SIGINT, signal.SIGTERM)}
+    failure = None
     t0 = time.monotonic()
     try:
-        while duration is None or time.monotonic() - t0 < duration:
+        while not stop and (duration is None or time.monotonic() - t0 < duration):
             time.sleep(0.05)
             if emu.host.error is not None:
-                raise click.ClickException(f"emulator failed: {emu.host.error}")
+                failure = f"the bus {cfg.rig.bus} failed while serving: {emu.host.error}"
+                break
             if emu.listener is not None and emu.listener.error is not None:
-                raise click.ClickException(f"instruction listener on {instructions} failed: {emu.listener.error}")
-    except KeyboardInterrupt:
-        pass
+                failure = f"instruction listener on {instructions} failed: {emu.listener.error}"
+                break
     finally:
         heard = emu.listener.received if emu.listener is not None else None
-        emu.close()
-        click.echo(f"served {emu.sim.cycles} SYNC cycles"
+        try:
+            emu.close()
+        except Exception:  # a bus that went away cannot be shut down cleanly; said below
+            pass
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        why = f"stopped by {stop[0]}" if stop else ("failed" if failure else "duration elapsed")
+        click.echo(f"{why}: served {emu.sim.cycles} SYNC cycles"
                    + (f", {heard} instructions" if heard is not None else ""), err=True)
-        for t, ins, why in emu.sim.refused_instructions:
-            click.echo(f"the participant could not follow {ins} at t = {t:.3f} s: {why}", err=True)
+        for t, ins, reason in emu.sim.refused_instructions:
+            click.echo(f"the participant could not follow {ins} at t = {t:.3f} s: {reason}", err=True)
+    if failure:
+        raise click.ClickException(failure)
 
 
-@main.command()
+@main.command(epilog=EXIT_CODES_HELP)
 @click.argument("what")
-@click.option("--rig", "rig_file", default="rigs/linear-axes.toml", show_default=True,
-              type=click.Path(exists=True, dir_okay=False), help="rig file (TOML)")
-@click.option("--duration", type=float, default=10.0, show_default=True, help="seconds of control time (admittance)")
+@click.option("--rig", "rig_file", default="linear-axes", show_default=True, help=RIG_HELP)
+@click.option("--duration", type=float, default=None,
+              help="seconds of control time (admittance only; default 10)")
 @click.option("--lockstep", is_flag=True, help="simulated time, as fast as the CPU allows (emulated rigs)")
 @click.option("--seed", type=int, default=None, help="seed of the emulated rig and the protocol's randomisation")
-@click.option("--out", type=click.Path(dir_okay=False), default=None, help="MCAP recording to write")
+@click.option("--out", type=click.Path(dir_okay=False), default=None,
+              help="MCAP recording to write (default: WHAT-seedN-DATE-TIME.mcap here; every run records)")
+@click.option("--overwrite", is_flag=True, help="replace --out if it exists (refused otherwise)")
+@click.option("--no-record", is_flag=True, help="do not record this run")
 @click.option("--bus", default=None, help="override the rig file's bus")
 @click.option("--resume", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="resume a protocol session from this recording's last completed trial")
+              help="protocols only: resume the session from this recording's last completed trial")
 @click.option("--fifo", type=int, default=0, help="real time only: SCHED_FIFO priority (root), 0 = off")
-def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | None, out: str | None,
-        bus: str | None, resume: str | None, fifo: int) -> None:
-    """Run WHAT on a rig: 'admittance' (free admittance control) or a protocol file.
+def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: int | None, out: str | None,
+        overwrite: bool, no_record: bool, bus: str | None, resume: str | None, fifo: int) -> None:
+    """Run WHAT on a rig: 'admittance' (free admittance control) or a protocol (a file or a packaged name).
 
+    Every run records: without --out the file is named after WHAT, the seed and
+    the time, in the current folder, and the banner says where. An existing
+    --out is refused unless --overwrite; a run that fails before its first
+    control cycle leaves no file behind and an existing one untouched.
     Ctrl-C, SIGTERM or the key 'e' stop the rig safely (quick stop, disable).
     """
-    cfg = _load(rig_file, bus)
+    if no_record and out is not None:
+        raise click.ClickException("--no-record and --out: give one of them")
     command = " ".join(["hicdev", *sys.argv[1:]])
     if what == "admittance":
-        from hicdev.devices import DeviceError
-        from hicdev.recording.background import RecordingError
-        from hicdev.session import run_admittance
-        from hicdev.wire.bus import BusError
-
-        try:
-            sess = run_admittance(cfg, duration, lockstep=lockstep, seed=seed, out=out, command=command,
-                                  fifo_priority=fifo, on_session=lambda s: _estop_key_thread(s.safety))
-        except (BusError, ConfigError) as exc:
-            raise click.ClickException(str(exc)) from None
-        except DeviceError as exc:
-            raise click.ClickException(f"rig bring-up failed (drives disabled): {exc}") from None
-        except RecordingError as exc:
-            raise click.ClickException(f"recording failed, session ended with the drives disabled: {exc}") from None
-        loop = sess.loop
-        s = loop.stats if loop else None
-        if s:
-            click.echo(f"ran {s.cycles} cycles ({s.sim_s:.2f} s of control time) in {s.wall_s:.2f} s wall "
-                       f"({s.realtime_factor:.1f}x real time), late answers {s.late_answers}", err=True)
-            if s.clock:
-                click.echo("clock: " + ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}"
-                                                 for k, v in s.clock.items()), err=True)
-        if sess.safety.stop:
-            st = sess.safety.stop
-            click.echo(f"SAFETY STOP at t = {st.time:.3f} s: {st.cause}: {st.message}", err=True)
-        if out:
-            click.echo(f"recording: {out}", err=True)
+        if resume is not None:
+            raise click.ClickException("--resume: only a protocol session can be resumed; "
+                                       "an admittance run starts afresh")
+        _check_duration(duration)
+        cfg = _load(rig_file, bus)
+        _run_admittance(cfg, 10.0 if duration is None else duration, lockstep, seed,
+                        None if no_record else out, overwrite, fifo, command, default_out=not no_record)
         return
+    if duration is not None:
+        raise click.ClickException("--duration: a protocol run lasts as long as its trials; leave --duration out "
+                                   "(stop it early with e, space or Ctrl-C, and resume it later)")
     from hicdev.devices import DeviceError
     from hicdev.experiment.engine import run_protocol_cli
     from hicdev.recording.background import RecordingError
+    from hicdev.rigfiles import resolve_protocol
     from hicdev.wire.bus import BusError
 
+    cfg = _load(rig_file, bus)
     try:
-        run_protocol_cli(what, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command)
+        path = resolve_protocol(what)
+    except ConfigError as exc:
+        raise click.ClickException(f"{exc} (or 'admittance')") from None
+    try:
+        run_protocol_cli(path, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command,
+                         overwrite=overwrite, record=not no_record, estop_key=_estop_key_thread)
     except (BusError, ConfigError) as exc:
         raise click.ClickException(str(exc)) from None
     except (DeviceError, RecordingError) as exc:
         raise click.ClickException(f"session ended with the drives disabled: {exc}") from None
 
 
+def _run_admittance(cfg, duration: float, lockstep: bool, seed: int | None, out: str | None, overwrite: bool,
+                    fifo: int, command: str, default_out: bool) -> None:
+    import time
+
+    from hicdev.console import StatusLine, banner
+    from hicdev.devices import DeviceError
+    from hicdev.recording.background import RecordingError
+    from hicdev.session import check_out, run_admittance
+    from hicdev.wire.bus import BusError
+
+    seed_used = cfg.emulator.seed if seed is None else seed
+    if out is None and default_out:
+        out = f"admittance-seed{seed_used}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    status: list[StatusLine] = []
+
+    def on_session(s) -> None:
+        click.echo(banner(f"admittance for {duration:g} s", cfg, out, lockstep, seed_used), err=True)
+        _estop_key_thread(s.safety)
+
+    def make_status(s) -> StatusLine:
+        status.append(StatusLine(s))
+        return status[0]
+
+    try:
+        check_out(out, overwrite)
+        sess = run_admittance(cfg, duration, lockstep=lockstep, seed=seed, out=out, command=command,
+                              fifo_priority=fifo, on_session=on_session, status=make_status)
+    except (BusError, ConfigError) as exc:
+        raise click.ClickException(str(exc)) from None
+    except DeviceError as exc:
+        raise click.ClickException(f"rig bring-up failed (drives disabled): {exc}") from None
+    except RecordingError as exc:
+        raise click.ClickException(f"recording failed, session ended with the drives disabled: {exc}") from None
+    finally:
+        for st in status:
+            st.close()
+    loop = sess.loop
+    s = loop.stats if loop else None
+    if s:
+        click.echo(f"ran {s.cycles} cycles ({s.sim_s:.2f} s of control time) in {s.wall_s:.2f} s wall "
+                   f"({s.realtime_factor:.1f}x real time), late answers {s.late_answers}", err=True)
+        if s.clock:
+            click.echo("clock: " + ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}"
+                                             for k, v in s.clock.items()), err=True)
+    if sess.recorded:
+        click.echo(f"recording: {out}", err=True)
+    elif out:
+        click.echo(f"no recording written: the run ended before its first cycle", err=True)
+    if sess.safety.stop:
+        st = sess.safety.stop
+        click.echo(f"SAFETY STOP at t = {st.time:.3f} s: {st.cause}: {st.message}", err=True)
+        sys.exit(EXIT_SAFETY_STOP)
+
+
 @main.command()
 @click.argument("recording", type=click.Path(exists=True, dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 def inspect(recording: str, as_json: bool) -> None:
-    """Summarise a recording: channels, message counts, rates, duration, events."""
+    """Summarise a recording: channels, message counts, rates, duration, events.
+
+    Exit status 1 for a file that is empty or holds no message.
+    """
     from hicdev.recording.summary import format_summary, summarize
 
     try:
@@ -196,6 +303,24 @@ def inspect(recording: str, as_json: bool) -> None:
     except (ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(json.dumps(summary, indent=2, default=str) if as_json else format_summary(summary))
+    messages = (sum(c["messages"] for c in summary["channels"]) + summary["frames"]["count"]
+                + summary["events"]["count"])
+    if messages == 0:
+        raise click.ClickException(f"{recording}: the recording holds no message")
+
+
+def _tell(notes: list[str], strict: bool) -> None:
+    """Say on stderr what the reader must know of the data (truncated, incomplete); --strict: refuse it."""
+    for note in notes:
+        click.echo(f"{'Error' if strict else 'warning'}: {note}", err=True)
+    if strict and notes:
+        sys.exit(EXIT_FAILURE)
+
+
+def _recording_notes(rec) -> list[str]:
+    from hicdev.recording.summary import completeness_notes
+
+    return completeness_notes(rec.path, rec.metadata, rec.events, rec.truncated)
 
 
 @main.group()
@@ -207,7 +332,8 @@ def export() -> None:
 @click.argument("recording", type=click.Path(exists=True, dir_okay=False))
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="log file (default: stdout)")
 @click.option("--interface", default="can0", show_default=True, help="interface name written in each line")
-def export_candump(recording: str, output: str | None, interface: str) -> None:
+@click.option("--strict", is_flag=True, help="refuse a truncated recording or an incomplete session (exit 1)")
+def export_candump(recording: str, output: str | None, interface: str, strict: bool) -> None:
     """Write the raw CAN frames of RECORDING in candump -l log format."""
     from hicdev.recording.candump import write_candump
     from hicdev.recording.reader import read_recording
@@ -216,6 +342,7 @@ def export_candump(recording: str, output: str | None, interface: str) -> None:
         rec = read_recording(recording)
     except (ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
+    _tell(_recording_notes(rec), strict)
     if output:
         with open(output, "w") as fh:
             n = write_candump(rec, fh, interface=interface)
@@ -226,12 +353,13 @@ def export_candump(recording: str, output: str | None, interface: str) -> None:
 
 @main.command()
 @click.argument("log", type=click.Path(exists=True, dir_okay=False))
-@click.option("--rig", "rig_file", default="rigs/linear-axes.toml", show_default=True,
-              type=click.Path(exists=True, dir_okay=False), help="rig file: node IDs, physics and seed of the emulated rig")
+@click.option("--rig", "rig_file", default="linear-axes", show_default=True,
+              help=RIG_HELP + ": node IDs, physics and seed of the emulated rig")
 @click.option("--bus", default=None, help="bus to replay on (default: a private in-process bus)")
 @click.option("--speed", default="lockstep", show_default=True,
               help="'lockstep' (one frame at a time, simulated time) or a real-time factor, e.g. 1.0")
-@click.option("--seed", type=int, default=None, help="emulator seed (as given to hicdev run --seed)")
+@click.option("--seed", type=int, default=None,
+              help="emulator seed (default: the one an MCAP recording stores; a candump log stores none)")
 @click.option("--external", is_flag=True, help="do not start emulators: one already serves --bus (hicdev emulate)")
 @click.option("--max-report", type=int, default=20, show_default=True, help="differences to print")
 def replay(log: str, rig_file: str, bus: str | None, speed: str, seed: int | None, external: bool,
@@ -239,23 +367,54 @@ def replay(log: str, rig_file: str, bus: str | None, speed: str, seed: int | Non
     """Replay the controller's frames of LOG (candump log or MCAP) against the emulated rig.
 
     Prints what the emulator answered against the devices' frames in LOG;
-    exit status 1 when they differ.
+    exit status 1 when they differ, with the likely causes first.
     """
     from hicdev.emulators.replay import ReplayError, replay_candump
     from hicdev.recording.candump import CandumpError
+    from hicdev.tools.replay_causes import likely_causes, recorded_run
 
     cfg = _load(rig_file, bus)
     try:
         pace = "lockstep" if speed == "lockstep" else float(speed)
     except ValueError:
-        raise click.BadParameter(f"{speed!r}: use 'lockstep' or a number > 0", param_hint="--speed") from None
+        raise click.ClickException(f"--speed: {speed!r}: use 'lockstep' or a number > 0") from None
+    recorded = recorded_run(log)
+    if seed is None and recorded.seed is not None:
+        seed = recorded.seed
+        click.echo(f"seed {seed}: from the recording's metadata (run.seed)", err=True)
+    elif seed is None:
+        click.echo(f"seed {cfg.emulator.seed}: the rig file's ({'a candump log stores none' if recorded.is_log else 'the recording stores none'}; "
+                   "give --seed as given to hicdev run)", err=True)
     try:
         report = replay_candump(log, bus, rig=cfg, speed=pace, serve=not external, seed=seed)
     except (ReplayError, CandumpError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
-    click.echo("\n".join(report.summary().splitlines()[: 4 + max_report]))
+    lines = report.summary().splitlines()
     if not report.ok:
-        raise SystemExit(1)
+        causes = likely_causes(recorded, cfg, cfg.emulator.seed if seed is None else seed)
+        lines[1:1] = ["likely causes, most likely first:", *(f"  - {c}" for c in causes)]
+        click.echo("\n".join(lines[: 4 + len(causes) + 1 + max_report]))
+        raise SystemExit(EXIT_FAILURE)
+    click.echo("\n".join(lines[: 4 + max_report]))
+
+
+@main.command("rigs")
+def rigs_cmd() -> None:
+    """List the packaged rig files (--rig NAME works from any folder) and protocols."""
+    from hicdev.rigfiles import packaged
+
+    for kind in ("rigs", "protocols"):
+        click.echo(f"{kind}:")
+        for name, path in packaged(kind).items():
+            first = ""
+            if kind == "rigs":
+                try:
+                    c = load_rig(path)
+                    first = f"{c.rig.name}, bus {c.rig.bus}" + (", emulated" if c.rig.emulated else "") + (
+                        ", emulator in another process" if c.rig.emulator_peer else "")
+                except ConfigError as exc:
+                    first = f"invalid: {exc}"
+            click.echo(f"  {name:<28} {first}  ({path})" if first else f"  {name:<28} ({path})")
 
 
 @main.group()
@@ -289,8 +448,9 @@ def analyze() -> None:
 @click.option("--json", "as_json", is_flag=True, help="print only the JSON object of the results")
 @click.option("--arm-lengths", nargs=2, type=float, default=None, metavar="L1 L2",
               help="participant upper-arm and forearm lengths, m (default: the recording's ground truth)")
+@click.option("--strict", is_flag=True, help="refuse a truncated recording or an incomplete session (exit 1)")
 def analyze_impedance(static_rec: str, dynamic_rec: str, report_dir: str | None, as_json: bool,
-                      arm_lengths: tuple[float, float] | None) -> None:
+                      arm_lengths: tuple[float, float] | None, strict: bool) -> None:
     """Estimate pi (STATIC session) and D_q, K_q (DYNAMIC session) by feedback jerk isolation.
 
     STATIC and DYNAMIC are protocol recordings (MCAP); a resumed session is given as its
@@ -304,6 +464,7 @@ def analyze_impedance(static_rec: str, dynamic_rec: str, report_dir: str | None,
     try:
         static = read_session(static_rec.split(","))
         dynamic = read_session(dynamic_rec.split(","))
+        _tell(static.notes() + dynamic.notes(), strict)
         rep = analyze_sessions(static, dynamic, arm_lengths=arm_lengths, report_dir=report_dir)
     except (RecordingError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None

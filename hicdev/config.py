@@ -206,12 +206,55 @@ class RigConfig(_Strict):
         return self.model_copy(update={"rig": self.rig.model_copy(update={"bus": bus})})
 
 
-def format_validation(path: str, exc: ValidationError, tags: tuple[str, ...] = ("hand", "arm")) -> str:
+def _known_keys(model: type[BaseModel] | None, loc: tuple) -> list[str]:
+    """The field names a model accepts at ``loc`` (for "did you mean"); [] when unknown."""
+    import typing
+
+    skip_key = False
+    models = [model] if model is not None else []
+    for part in loc:
+        if skip_key:  # the key of a dict of models (axes.x1)
+            skip_key = False
+            continue
+        field = next((m.model_fields[part] for m in models if part in m.model_fields), None)
+        if field is None:
+            return []
+        skip_key = typing.get_origin(field.annotation) is dict
+        models = _model_types(field.annotation)  # a union: any of its members' fields
+    return sorted({k for m in models for k in m.model_fields})
+
+
+def _model_types(annotation) -> list[type[BaseModel]]:
+    import typing
+
+    args = typing.get_args(annotation)
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    out = []
+    for a in args:
+        out += _model_types(a)
+    return out
+
+
+def _unknown_key_hint(model, loc: tuple) -> str:
+    import difflib
+
+    if not loc or not isinstance(loc[-1], str):
+        return ""
+    known = [k for k in _known_keys(model, loc[:-1]) if k not in ("source", "text")]
+    close = difflib.get_close_matches(loc[-1], known, n=3, cutoff=0.6)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
+def format_validation(path: str, exc: ValidationError, tags: tuple[str, ...] = ("hand", "arm"),
+                      model: type[BaseModel] | None = None) -> str:
     """One ``file: field: reason`` line per error (``tags`` are union discriminators, not fields)."""
     lines = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in tags))
         msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            msg += _unknown_key_hint(model, tuple(p for p in err["loc"] if not (isinstance(p, str) and p in tags)))
         if not loc and ": " in msg and msg.split(": ", 1)[0].count(" ") == 0:
             loc, msg = msg.split(": ", 1)  # a cross-field check that names its own field
         lines.append(f"{path}: {loc or '(file)'}: {msg}")
@@ -227,7 +270,7 @@ def parse_toml(text: str, source: str, model: type[BaseModel], tags: tuple[str, 
     try:
         obj = model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(format_validation(source, exc, tags)) from None
+        raise ConfigError(format_validation(source, exc, tags, model)) from None
     return obj.model_copy(update={"source": source, "text": text})
 
 

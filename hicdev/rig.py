@@ -11,7 +11,7 @@ listens for the protocol's instructions (hicdev/wire/participant_link.py) and
 from __future__ import annotations
 
 from hicdev.config import RigConfig
-from hicdev.devices import DeviceEvent
+from hicdev.devices import DeviceError, DeviceEvent
 from hicdev.drivers.cia402 import CiA402Drive
 from hicdev.drivers.jr3 import Jr3Sensor
 from hicdev.specs.jr3 import id_map_named
@@ -142,9 +142,46 @@ class LinearAxesRig:
         for axis in self.axes:
             axis.find(find_timeout)
             axis.configure()
+        if self.lockstep and not self.emulate:
+            self.check_peer_runs_lockstep()
         self.force.start()
         for axis in self.axes:
             axis.enable()
+
+    def check_peer_runs_lockstep(self, periods: float = 2.5) -> None:
+        """Refuse a lockstep run against an emulator whose clock is the wall, not the SYNC.
+
+        The test is on the wire: a drive emulated in lockstep (``hicdev emulate --lockstep``)
+        runs its timers on simulated time, which only SYNC advances, so between two of its
+        heartbeats there is always a SYNC. One started without ``--lockstep`` beats on the
+        wall clock (0x1017, set by ``configure()``): two heartbeats with no SYNC between them
+        within ``periods`` heartbeat periods give it away. Costs that long once, at bring-up.
+        """
+        port = self.port
+        last: dict[int, int] = {}
+        twice: list[int] = []
+
+        def on_heartbeat(msg) -> None:
+            if bytes(msg.data[:1]) == b"\x00":  # a boot-up, not a heartbeat
+                return
+            node = msg.arbitration_id - 0x700
+            if last.get(node) == port.sync_count:
+                twice.append(node)
+            last[node] = port.sync_count
+
+        ids = [0x700 + a.node_id for a in self.axes]
+        for i in ids:
+            port.subscribe(i, on_heartbeat)
+        try:
+            port.wait_until(lambda: bool(twice), periods * self.config.rig.heartbeat_ms * 1e-3)
+        finally:
+            for i in ids:
+                port.unsubscribe(i, on_heartbeat)
+        if twice:
+            raise DeviceError(
+                f"--lockstep: the emulator on {self.config.rig.bus} runs in real time (drive node {twice[0]} "
+                "sent two heartbeats with no SYNC between them: its clock is the wall, not the SYNC); start it "
+                "with 'hicdev emulate ... --lockstep', or run this client without --lockstep")
 
     def interaction_force(self) -> tuple[float, float]:
         if not self.force.tared:  # the board's filter is still settling after the start: no force yet

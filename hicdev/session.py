@@ -7,6 +7,7 @@ differ only in the rig file.
 
 from __future__ import annotations
 
+import math
 import platform
 import signal
 import sys
@@ -22,6 +23,27 @@ from hicdev.controllers.apps import AdmittanceApp
 from hicdev.controllers.loop import ControlLoop, LockstepClock, RealTimeClock
 from hicdev.controllers.safety import SafetySupervisor
 from hicdev.rig import LinearAxesRig
+
+
+class OutputExists(ConfigError):
+    """``--out`` names a file that exists and overwriting was not asked for."""
+
+
+def partial_path(out: Path) -> Path:
+    return out.with_name(out.name + ".partial")
+
+
+def check_out(out: str | Path | None, overwrite: bool) -> None:
+    """Refuse to replace an existing recording unless asked; before anything is opened."""
+    if out is None:
+        return
+    p = Path(out)
+    if p.is_dir():
+        raise ConfigError(f"--out: {out} is a directory; name the recording file")
+    if p.exists() and not overwrite:
+        raise OutputExists(f"--out: {out} exists; give another file, or --overwrite to replace it")
+    if not p.parent.exists():
+        raise ConfigError(f"--out: the folder {p.parent} does not exist")
 
 
 def software_versions() -> dict[str, str]:
@@ -50,22 +72,29 @@ class Session:
         self.lockstep = lockstep
         self.seed = config.emulator.seed
         self.recorder = recorder
+        self.out: Path | None = None      # where the recording ends up
+        self._partial: Path | None = None  # where it is written until the first cycle has run
         if self.recorder is None and out is not None:
             # Encoding and writing in a child process keeps them off the control thread.
             from hicdev.recording import Recorder
             from hicdev.recording.background import BackgroundRecorder
 
             metadata = self._metadata(command, extra_metadata)
+            # Until the first control cycle the recording is a '.partial' beside OUT: a run that
+            # fails before it (bus, bring-up) leaves an existing OUT untouched and no empty file.
+            self.out = Path(out)
+            self._partial = partial_path(self.out)
             if background_recorder:
-                self.recorder = BackgroundRecorder(str(out), metadata=metadata, wait_when_behind=lockstep)
+                self.recorder = BackgroundRecorder(str(self._partial), metadata=metadata,
+                                                   wait_when_behind=lockstep)
             else:
-                self.recorder = Recorder(str(out), metadata=metadata)
+                self.recorder = Recorder(str(self._partial), metadata=metadata)
         self.closed = False
         try:
             self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
         except BaseException:
             if self.recorder is not None:  # no rig, no recording: leave no writer process behind
-                self.recorder.close()
+                self._discard_recording()
             raise
         # Control time during bring-up: 0 in lockstep (deterministic recordings),
         # seconds since the session started in real time.
@@ -109,7 +138,8 @@ class Session:
         self.rig.bring_up()
         self.event("rig.enabled", axes=",".join(a.name for a in self.rig.axes))
 
-    def make_loop(self, app) -> ControlLoop:
+    def make_loop(self, app, on_cycle=None) -> ControlLoop:
+        """The control loop of ``app``; ``on_cycle(t)`` after every cycle (a status line, say)."""
         rig = self.config.rig
         port = self.rig.port
         beat_id, beat_every = 0x700 + rig.master_node_id, rig.master_heartbeat_ms * 1e-3
@@ -117,12 +147,16 @@ class Session:
         tick = self.recorder.tick if self.recorder is not None else None
 
         def on_cycle_end(t: float) -> None:
+            if self._partial is not None:  # the first cycle ran: the recording takes its name
+                self._commit_recording()
             # The controller's heartbeat (NMT operational), on control time; the drives watch it.
             if next_beat[0] is None or t >= next_beat[0]:
                 port.send(beat_id, b"\x05")
                 next_beat[0] = t + beat_every
             if tick is not None:
                 tick(t)
+            if on_cycle is not None:
+                on_cycle(t)
 
         self.loop = ControlLoop(port, self.rig.devices, self.safety, app, self.clock, on_cycle_end=on_cycle_end)
         return self.loop
@@ -144,8 +178,29 @@ class Session:
             self.rig.close()
             self._event(t, "rig.disabled", {})
         finally:
-            if self.recorder is not None:
+            if self._partial is not None:  # no cycle ran: nothing worth keeping was recorded
+                self._discard_recording()
+            elif self.recorder is not None:
                 self.recorder.close()
+
+    @property
+    def recorded(self) -> bool:
+        """Whether the run left a recording at ``out`` (it ran at least one control cycle)."""
+        return self.out is not None and self._partial is None
+
+    def _commit_recording(self) -> None:
+        # The writer keeps its open file across the rename (POSIX): a kill later still leaves OUT.
+        self._partial.replace(self.out)
+        self._partial = None
+        if hasattr(self.recorder, "path"):
+            self.recorder.path = self.out
+
+    def _discard_recording(self) -> None:
+        try:
+            self.recorder.close()
+        finally:
+            if self._partial is not None:
+                self._partial.unlink(missing_ok=True)
 
     def __enter__(self):
         return self
@@ -176,11 +231,14 @@ def estop_on_signals(safety: SafetySupervisor):
 
 def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True, seed: int | None = None,
                    out=None, participant=None, command: str = "", fifo_priority: int = 0,
-                   stop_after_safety: float = 0.1, on_session=None):
+                   stop_after_safety: float = 0.1, on_session=None, status=None):
     """An admittance session: bring up, run ``duration`` s (or until a stop), close. Returns the session.
 
-    ``on_session(session)`` is called before bring-up (the CLI hooks its E-stop key there).
+    ``on_session(session)`` is called before bring-up (the CLI hooks its E-stop key there);
+    ``status(session)`` after it returns a per-cycle callable (the CLI's live status line).
     """
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ConfigError(f"--duration: must be a finite number of seconds > 0, got {duration!r}")
     sess = Session(config, lockstep=lockstep, seed=seed, out=out, participant=participant,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority)
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
@@ -191,7 +249,7 @@ def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True,
             sess.bring_up()
             app = sess.admittance_app()
             app.start()
-            loop = sess.make_loop(app)
+            loop = sess.make_loop(app, on_cycle=status(sess) if status is not None else None)
             stop_at = []
 
             def until():

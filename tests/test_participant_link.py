@@ -201,7 +201,7 @@ def test_emulate_refuses_a_taken_instruction_address():
     assert res.exit_code != 0
     assert f"cannot listen for instructions on {link_addr}" in res.output, res.output
     res = CliRunner().invoke(main, ["emulate", "linear-axes", "--rig", str(ARM_RIG), "--instructions", "nowhere"])
-    assert res.exit_code == 2 and "expected HOST:PORT" in res.output
+    assert res.exit_code == 1 and "expected HOST:PORT" in res.output
 
 
 # -- acceptance: two processes, a protocol, the arm hears it ---------------------------

@@ -91,6 +91,17 @@ class SessionData:
     true_K: np.ndarray | None = None
     incomplete: list[int] = field(default_factory=list)
     force_lag_s: float = 0.0         # how far /force lags /axes (protocol metadata), s
+    planned: int = 0                 # trials in the session's plan (0: not recorded)
+    truncated: list[str] = field(default_factory=list)  # parts whose writer did not finish
+
+    def notes(self) -> list[str]:
+        """What the reader of an analysis must be told: truncated parts, trials the session lacks."""
+        out = [f"{p}: the recording is truncated: its writer did not finish" for p in self.truncated]
+        if self.planned and len(self.trials) < self.planned:
+            out.append(f"session {self.session_id[:8]} ({self.protocol}): incomplete: {len(self.trials)} of "
+                       f"{self.planned} trials completed ({len(self.incomplete)} ended incomplete); the "
+                       "analysis uses the completed ones")
+        return out
 
     @property
     def perturbed(self) -> list[Trial]:
@@ -330,6 +341,7 @@ def read_session(paths: str | Path | Sequence[str | Path]) -> SessionData:
         np.array(d_true, dtype=float) if have_truth and d_true else None,
         np.array(k_true, dtype=float) if have_truth and k_true else None,
         sorted(incomplete - set(chosen)), float(md0.get("force_lag_s", 0.0)),
+        int(md0.get("trials", 0) or 0), [p.rec.path for p in parts if p.rec.truncated],
     )
 
 

@@ -153,9 +153,8 @@ class ThreadedHost(_Host):
                 now = self.sim.time() if self.lockstep else time.monotonic() - t0
                 for node in self.sim.nodes:
                     node.tick(now)
-        except BaseException as exc:  # reported to whoever joins the host
+        except Exception as exc:  # reported to whoever watches the host (``error``), not as a traceback
             self.error = exc
-            raise
 
     def close(self, timeout: float = 2.0) -> None:
         self._stop.set()

@@ -285,6 +285,7 @@ class ResumePoint:
     text: str               # the protocol file text of the session
     previous: str           # the recording resumed from
     completed: list[int] = field(default_factory=list)
+    lockstep: bool | None = None  # how the previous part ran (None: not recorded)
 
 
 def resume_point(metadata: dict, events: list[dict], path: str = "<recording>") -> ResumePoint:
@@ -307,7 +308,9 @@ def resume_point(metadata: dict, events: list[dict], path: str = "<recording>") 
         nxt += 1
     if nxt > len(plan.trials):
         raise ConfigError(f"{path}: nothing to resume: all {len(plan.trials)} trials of the session are completed")
-    return ResumePoint(session_id, part + 1, nxt, plan, seed, text, str(path), completed)
+    run_lockstep = (metadata.get("run") or {}).get("lockstep")
+    lockstep = None if run_lockstep is None else run_lockstep == "true"
+    return ResumePoint(session_id, part + 1, nxt, plan, seed, text, str(path), completed, lockstep)
 
 
 def read_resume_point(path: str | Path) -> ResumePoint:
@@ -337,8 +340,13 @@ class ProtocolRun:
         return self.app.summary()["remaining"] == 0
 
 
-def prepare(proto: ProtocolFile, cfg: RigConfig, seed: int | None, resume: str | Path | None):
-    """Validate and plan; nothing is opened. Returns (plan, trials to run, seed, part, session id, first, prev)."""
+def prepare(proto: ProtocolFile, cfg: RigConfig, seed: int | None, resume: str | Path | None,
+            lockstep: bool | None = None):
+    """Validate and plan; nothing is opened. Returns (plan, trials to run, seed, part, session id, first, prev).
+
+    A session resumes on the same time base it began on (``lockstep``): its parts
+    must be comparable, and a lockstep session is reproducible only in lockstep.
+    """
     check_against_rig(proto, cfg)
     if resume is None:
         seed = cfg.emulator.seed if seed is None else seed
@@ -353,6 +361,10 @@ def prepare(proto: ProtocolFile, cfg: RigConfig, seed: int | None, resume: str |
     if seed is not None and seed != rp.seed:
         raise ConfigError(f"--seed: {seed} differs from the session's seed {rp.seed} in {resume}; "
                           "leave --seed out to resume")
+    if lockstep is not None and rp.lockstep is not None and lockstep != rp.lockstep:
+        was, now = ("lockstep", "real time") if rp.lockstep else ("real time", "lockstep")
+        raise ConfigError(f"--resume: the session in {resume} ran in {was}; it cannot go on in {now} "
+                          f"({'add' if rp.lockstep else 'leave out'} --lockstep)")
     return rp.plan, rp.plan.from_trial(rp.next_trial), rp.seed, rp.part, rp.session_id, rp.next_trial, rp.previous
 
 
@@ -392,16 +404,17 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
                  seed: int | None = None, out: str | Path | None = None, resume: str | Path | None = None,
                  command: str = "", progress: Progress | None = None, fifo_priority: int = 0,
                  stop_after_safety: float = 0.1, max_trials: int | None = None,
-                 participant=None) -> ProtocolRun:
+                 participant=None, on_session=None) -> ProtocolRun:
     """Run a protocol (or the rest of a session) on the rig of ``cfg``; returns when it ends.
 
     Everything that can be refused is refused before the session is built.
     ``max_trials`` stops after that many trials of this part (tests, dry runs); ``participant``
-    replaces the emulated rig's participant of the rig file (a Participant model).
+    replaces the emulated rig's participant of the rig file (a Participant model);
+    ``on_session(session, session_seed)`` is called before bring-up.
     """
     if not isinstance(proto, ProtocolFile):
         proto = load_protocol(proto)
-    plan, trials, seed, part, session_id, first, previous = prepare(proto, cfg, seed, resume)
+    plan, trials, seed, part, session_id, first, previous = prepare(proto, cfg, seed, resume, lockstep)
     if max_trials is not None:
         trials = trials[:max_trials]
     if out is not None and resume is not None and Path(out).resolve() == Path(resume).resolve():
@@ -419,6 +432,8 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
     with estop_on_signals(sess.safety):
         try:
+            if on_session is not None:  # before bring-up: the CLI's banner and E-stop key
+                on_session(sess, seed)
             sess.bring_up()
             app = ProtocolApp(sess, proto, trials, origin=origin, progress=progress)
             loop = sess.make_loop(app)
@@ -443,7 +458,7 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
                 except Exception:  # a failed recorder is reported by close() below
                     pass
             sess.close()
-    return ProtocolRun(sess, app, plan, part, session_id, first, None if out is None else str(out),
+    return ProtocolRun(sess, app, plan, part, session_id, first, str(out) if sess.recorded else None,
                        time.perf_counter() - w0)
 
 
@@ -453,6 +468,27 @@ def _default_out(proto: ProtocolFile, seed: int | None, resume: str | None) -> s
         return str(p.with_name(f"{p.stem}-resumed-{time.strftime('%Y%m%d-%H%M%S')}.mcap"))
     stem = Path(proto.source).stem or proto.name
     return f"{stem}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+
+
+def _next_part_name(out: str, part: int) -> str:
+    p = Path(out)
+    stem = p.stem
+    tail = stem.rsplit("-part", 1)
+    if len(tail) == 2 and tail[1].isdigit():
+        stem = tail[0]
+    return str(p.with_name(f"{stem}-part{part}{p.suffix or '.mcap'}"))
+
+
+def resume_command(run: ProtocolRun, rig_file: str, protocol_file: str) -> str:
+    """The command that continues this session, complete (rig, bus, time base, seed, out): paste it."""
+    import shlex
+
+    sess = run.session
+    args = ["hicdev", "run", protocol_file, "--rig", rig_file, "--bus", sess.config.rig.bus]
+    if sess.lockstep:
+        args.append("--lockstep")
+    args += ["--seed", str(run.plan.seed), "--resume", run.out, "--out", _next_part_name(run.out, run.part + 1)]
+    return " ".join(shlex.quote(a) for a in args)
 
 
 def format_summary(run: ProtocolRun, rig_file: str, protocol_file: str) -> list[str]:
@@ -473,27 +509,42 @@ def format_summary(run: ProtocolRun, rig_file: str, protocol_file: str) -> list[
     if run.out:
         lines.append(f"recording: {run.out}")
         if s["remaining"]:
-            lines.append(f"resume with: hicdev run {protocol_file} --rig {rig_file} --resume {run.out}")
+            lines.append(f"resume with: {resume_command(run, rig_file, protocol_file)}")
+    elif run.session.out is not None:
+        lines.append("no recording written: the run ended before its first cycle")
     return lines
 
 
 def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | None, out: str | None,
-                     resume: str | None, command: str, stream: TextIO | None = None) -> ProtocolRun:
-    """``hicdev run PROTOCOL --rig FILE ...``: progress on stderr, a final summary, exit 1 if incomplete."""
+                     resume: str | None, command: str, stream: TextIO | None = None, overwrite: bool = False,
+                     record: bool = True, estop_key=None) -> ProtocolRun:
+    """``hicdev run PROTOCOL --rig FILE ...``: a banner and progress on stderr, a final summary.
+
+    Exits 3 after a safety stop, 1 when the session ended short otherwise (hicdev.console).
+    """
     import click
 
+    from hicdev.console import EXIT_FAILURE, EXIT_SAFETY_STOP, banner
     from hicdev.devices import DeviceError
+    from hicdev.session import check_out
 
     stream = stream if stream is not None else sys.stderr
     try:
         proto = load_protocol(path)
-        if out is None:
+        if out is None and record:
             out = _default_out(proto, cfg.emulator.seed if seed is None else seed, resume)
+        check_out(out, overwrite)
         total = len(expand(proto, 0).trials)
         progress = Progress(proto.name, total, stream=stream)
         progress.blocks = proto.task.blocks if proto.task.kind == "dynamic" else len(proto.task.positions)
+
+        def on_session(sess: Session, session_seed: int) -> None:
+            click.echo(banner(f"protocol {proto.name}", cfg, out, lockstep, session_seed), err=True)
+            if estop_key is not None:
+                estop_key(sess.safety)
+
         run = run_protocol(proto, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume,
-                           command=command, progress=progress)
+                           command=command, progress=progress, on_session=on_session)
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from None
     except DeviceError as exc:
@@ -501,11 +552,13 @@ def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | N
         raise click.ClickException(f"rig failure, drives disabled: {exc}") from None
     for line in format_summary(run, cfg.source, path):
         click.echo(line, err=True)
+    if run.session.safety.stop is not None:
+        sys.exit(EXIT_SAFETY_STOP)
     if not run.completed:
-        sys.exit(1)
+        sys.exit(EXIT_FAILURE)
     return run
 
 
 __all__ = ["ProtocolApp", "ProtocolRun", "ResumePoint", "format_summary",
-           "perturbation_profiles", "prepare", "read_resume_point", "resume_point", "run_protocol",
+           "perturbation_profiles", "prepare", "read_resume_point", "resume_command", "resume_point", "run_protocol",
            "run_protocol_cli"]

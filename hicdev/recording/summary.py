@@ -107,3 +107,30 @@ def format_summary(s: dict[str, Any]) -> str:
     if ev["count"] > len(ev["first"]):
         lines.append(f"  ... {ev['count'] - len(ev['first'])} more")
     return "\n".join(lines)
+
+
+def completeness_notes(path: str, metadata: dict, events: list[dict], truncated: bool,
+                       end_s: float | None = None) -> list[str]:
+    """What a reader of this recording must be told: a truncated file, a protocol session left incomplete.
+
+    Counts trials as the engine records them (``trial.end`` with outcome ``completed``);
+    a resumed part counts the trials before its ``first_trial`` as done in earlier parts.
+    """
+    notes = []
+    if truncated:
+        upto = f" (data up to {end_s:.3f} s)" if end_s is not None else ""
+        notes.append(f"{path}: the recording is truncated: its writer did not finish{upto}")
+    md = metadata.get("protocol") or {}
+    try:
+        planned, first = int(md["trials"]), int(md.get("first_trial", 1))
+    except (KeyError, ValueError):
+        return notes
+    done = len({e.get("trial") for e in events if e.get("kind") == "trial.end" and e.get("outcome") == "completed"})
+    incomplete = len({e.get("trial") for e in events if e.get("kind") == "trial.end"
+                      and e.get("outcome") != "completed"})
+    total = first - 1 + done
+    if total < planned:
+        earlier = f", trials 1-{first - 1} in earlier parts" if first > 1 else ""
+        notes.append(f"{path}: the session is incomplete: {total} of {planned} trials completed "
+                     f"({incomplete} ended incomplete{earlier})")
+    return notes
