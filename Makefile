@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/hicdev run admittance --rig rigs/linear-axes.toml --duration 10 --lockstep --seed 1 --out demo.mcap
+	$(VENV)/bin/hicdev run admittance --rig rigs/linear-axes.toml --duration 10 --lockstep --seed 1 --out demo.mcap --overwrite
 	$(VENV)/bin/hicdev inspect demo.mcap
 
 test: $(STAMP)

@@ -160,7 +160,14 @@ class ThreadedHost(_Host):
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout)
-        self.bus.shutdown()
+        try:
+            self.bus.shutdown()
+        except Exception:
+            if self.error is None:
+                raise
+            # The bus already failed (reported in ``error``): it cannot be shut down, and
+            # python-can would try again, with a traceback, when the object is collected.
+            self.bus._is_shutdown = True
 
     def serve_forever(self) -> None:
         self._run()
