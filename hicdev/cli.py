@@ -398,6 +398,41 @@ def replay(log: str, rig_file: str, bus: str | None, speed: str, seed: int | Non
     click.echo("\n".join(lines[: 4 + max_report]))
 
 
+@main.command()
+@click.option("--bus", default=None, help="the bus to scan (default: the rig file's)")
+@click.option("--rig", "rig_file", default=None, help=RIG_HELP + "; its node IDs are read and checked for clashes")
+@click.option("--listen", type=float, default=1.0, show_default=True, help="seconds to listen before reading")
+@click.option("--probe", is_flag=True, help="also SDO-read 0x1000 of every node ID 1..127 (reads only)")
+@click.option("--ask-jr3", is_flag=True, help="send the JR3 board's get-state and full-scale queries (rig file's node)")
+@click.option("--nmt-reset", is_flag=True, help="send NMT reset communication to all nodes first (they reboot "
+                                                "their communication and announce themselves; not on a running rig)")
+def scan(bus: str | None, rig_file: str | None, listen: float, probe: bool, ask_jr3: bool, nmt_reset: bool) -> None:
+    """List the nodes on a bus: boot-up and heartbeat states, identity objects, the JR3 board, ID clashes.
+
+    Only listens and reads (SDO uploads of 0x1000, 0x1008, 0x1009, 0x100A, 0x1018)
+    unless --ask-jr3 or --nmt-reset asks for more. An emulated rig file given without
+    --bus is scanned with its emulators started here. Exit status 1 on a clash with the rig file.
+    """
+    from hicdev.tools.scan import run_scan
+    from hicdev.wire.bus import BusError
+
+    _check_duration(listen)
+    cfg = _load(rig_file, bus) if rig_file else None
+    if bus is None and cfg is None:
+        raise click.ClickException("--bus: give the bus to scan (or --rig FILE, whose bus is scanned)")
+    if ask_jr3 and cfg is None:
+        raise click.ClickException("--ask-jr3: needs --rig FILE (the JR3's node ID and firmware)")
+    try:
+        # an emulated rig file without --bus: its emulators serve the scan, in this process
+        report = run_scan(cfg, bus or cfg.rig.bus, serve=bus is None, listen_s=listen, probe=probe, ask_jr3=ask_jr3,
+                          nmt_reset=nmt_reset)
+    except (BusError, ConfigError) as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(report.format())
+    if report.clashes:
+        sys.exit(EXIT_FAILURE)
+
+
 @main.command("rigs")
 def rigs_cmd() -> None:
     """List the packaged rig files (--rig NAME works from any folder) and protocols."""
