@@ -433,6 +433,57 @@ def scan(bus: str | None, rig_file: str | None, listen: float, probe: bool, ask_
         sys.exit(EXIT_FAILURE)
 
 
+@main.command()
+@click.option("--rig", "rig_file", required=True, help=RIG_HELP)
+@click.option("--bus", default=None, help="override the rig file's bus")
+@click.option("--yes", is_flag=True, help="do not wait for Enter (hands are already off the handle)")
+@click.option("--window", type=float, default=0.5, show_default=True, help="seconds of load checked before and after")
+@click.option("--tolerance-force", type=float, default=0.5, show_default=True,
+              help="N: the largest SD of a force (and mean after the tare) that counts as steady")
+@click.option("--tolerance-moment", type=float, default=0.05, show_default=True, help="N m, the same for moments")
+@click.option("--out", type=click.Path(dir_okay=False), default=None,
+              help="JSON record of the offsets and checks (default: jr3-zero-DATE-TIME.json here)")
+@click.option("--overwrite", is_flag=True, help="replace --out if it exists")
+def zero(rig_file: str, bus: str | None, yes: bool, window: float, tolerance_force: float,
+         tolerance_moment: float, out: str | None, overwrite: bool) -> None:
+    """Tare the JR3 with nobody touching the handle; check the load is steady before and after.
+
+    Needs the rig idle (no session running); the drives are not enabled. The offsets
+    (the load the tare removed) and both checks are written to --out. `hicdev run`
+    tares again by itself at start (after the filter settles): this command is the
+    check of the sensor and the record of its offsets.
+    """
+    import time
+    from pathlib import Path
+
+    from hicdev.tools.zero import ZeroError, run_zero
+    from hicdev.wire.bus import BusError
+
+    for name, v in (("--window", window), ("--tolerance-force", tolerance_force),
+                    ("--tolerance-moment", tolerance_moment)):
+        if not (math.isfinite(v) and v > 0):
+            raise click.ClickException(f"{name}: must be a finite number > 0, got {v}")
+    cfg = _load(rig_file, bus)
+    out = out or f"jr3-zero-{time.strftime('%Y%m%d-%H%M%S')}.json"
+    if Path(out).exists() and not overwrite:
+        raise click.ClickException(f"--out: {out} exists; give another file, or --overwrite to replace it")
+    click.echo(f"JR3 node {cfg.jr3.node_id} on {cfg.rig.bus} ({cfg.rig.name}): HANDS OFF THE HANDLE and its "
+               "cable until the check is done.", err=True)
+    if not yes:
+        click.prompt("Press Enter when nobody touches the handle (Ctrl-C to cancel)", default="",
+                     show_default=False, prompt_suffix=" ", err=True)
+    try:
+        res = run_zero(cfg, window_s=window, tol_force=tolerance_force, tol_moment=tolerance_moment)
+    except (BusError, ConfigError, ZeroError) as exc:
+        raise click.ClickException(str(exc)) from None
+    Path(out).write_text(json.dumps(res.to_json(), indent=2) + "\n")
+    units = ("N", "N", "N", "N m", "N m", "N m")
+    click.echo("offsets removed: " + ", ".join(f"{k} {v:+.3f} {u}" for (k, v), u in zip(res.offsets.items(), units)))
+    worst = max(res.before.sd[:3])
+    click.echo(f"load steady before (largest force SD {worst:.3f} N over {res.before.samples} samples) and after "
+               f"(largest |mean| {max(abs(m) for m in res.after.mean[:3]):.3f} N); record: {out}")
+
+
 @main.command("rigs")
 def rigs_cmd() -> None:
     """List the packaged rig files (--rig NAME works from any folder) and protocols."""
