@@ -42,6 +42,12 @@ def admittance(out, *extra):
                   "--out", out, *extra)
 
 
+@pytest.mark.parametrize("cmd", [["scan"], ["zero"], ["rigs"]])
+def test_the_new_commands_have_help(cmd):
+    res = invoke(*cmd, "--help")
+    assert res.exit_code == 0 and "Usage:" in res.output
+
+
 # -- never lose a recording ----------------------------------------------------------------
 def test_an_existing_out_is_refused_unless_overwrite(tmp_path):
     out = tmp_path / "run.mcap"

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import importlib.util
+import subprocess
+import sys
 import threading
 
+import pytest
 from click.testing import CliRunner
+
+from conftest import VCAN, vcan_available
 
 from hicdev.cli import main
 from hicdev.config import load_rig
@@ -13,6 +19,8 @@ from hicdev.tools.scan import scan
 from hicdev.wire.bus import open_bus
 from hicdev.wire.port import CanPort
 from rigtools import RIG
+
+_NO_VCAN = vcan_available()
 
 
 def _only_reads(sent):
@@ -77,3 +85,42 @@ def test_scan_command_asks_the_jr3_only_when_told_and_exits_1_on_a_clash(tmp_pat
     finally:
         emu.close()
     assert res.exit_code == 1 and "CLASH: x2: node 8 of the rig file did not answer" in res.output
+
+
+def _scan_emulated_bus(bus: str):
+    cfg = load_rig(RIG).with_bus(bus)
+    emu = EmulatedRig(cfg)  # the emulated rig serving that bus, as `hicdev emulate` does
+    try:
+        port = CanPort(open_bus(bus))
+        try:
+            return scan(port, bus, rig=cfg, listen_s=0.3, sdo_timeout=1.0, ask_jr3=True)
+        finally:
+            port.close()
+    finally:
+        emu.close()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("can_remote") is None,
+                    reason="python-can-remote is not installed (pip install python-can-remote)")
+def test_scan_over_a_remote_bus():
+    from test_cross_process import free_port, wait_for_port
+
+    port = free_port()
+    server = subprocess.Popen([sys.executable, "-m", "can_remote", "--interface=virtual", "--channel=0",
+                               f"--port={port}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for_port(port, server, 15)
+        rep = _scan_emulated_bus(f"remote:ws://127.0.0.1:{port}/")
+    finally:
+        server.kill()
+        server.wait(5)
+    assert rep.nodes[5].device_type == rep.nodes[6].device_type == 0x00020192 and not rep.clashes
+    assert rep.nodes[1].jr3 and "ready" in rep.nodes[1].jr3
+
+
+@pytest.mark.vcan
+@pytest.mark.skipif(_NO_VCAN is not None, reason=_NO_VCAN or "")
+def test_scan_over_socketcan_vcan0():
+    rep = _scan_emulated_bus(f"socketcan:{VCAN}")
+    assert rep.nodes[5].device_type == rep.nodes[6].device_type == 0x00020192 and not rep.clashes
+    assert rep.nodes[1].jr3 and "ready" in rep.nodes[1].jr3
