@@ -153,15 +153,21 @@ class ThreadedHost(_Host):
                 now = self.sim.time() if self.lockstep else time.monotonic() - t0
                 for node in self.sim.nodes:
                     node.tick(now)
-        except BaseException as exc:  # reported to whoever joins the host
+        except Exception as exc:  # reported to whoever watches the host (``error``), not as a traceback
             self.error = exc
-            raise
 
     def close(self, timeout: float = 2.0) -> None:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout)
-        self.bus.shutdown()
+        try:
+            self.bus.shutdown()
+        except Exception:
+            if self.error is None:
+                raise
+            # The bus already failed (reported in ``error``): it cannot be shut down, and
+            # python-can would try again, with a traceback, when the object is collected.
+            self.bus._is_shutdown = True
 
     def serve_forever(self) -> None:
         self._run()
