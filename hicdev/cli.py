@@ -224,6 +224,34 @@ def export_candump(recording: str, output: str | None, interface: str) -> None:
         write_candump(rec, sys.stdout, interface=interface)
 
 
+@export.command("parquet")
+@click.argument("recording", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False), required=True, help="folder to write")
+def export_parquet(recording: str, out_dir: str) -> None:
+    """Every channel of RECORDING as a Parquet file (units in the column metadata), events and frames too."""
+    from hicdev.recording.export import export_parquet as write
+
+    _export(lambda: write(recording, out_dir))
+
+
+@export.command("mat")
+@click.argument("recording", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False), required=True, help="folder to write")
+def export_mat(recording: str, out_dir: str) -> None:
+    """RECORDING as one MATLAB .mat file: a struct per channel, units, events, frames, metadata."""
+    from hicdev.recording.export import export_mat as write
+
+    _export(lambda: [write(recording, out_dir)])
+
+
+def _export(write) -> None:
+    try:
+        paths = write()
+    except (ValueError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo("wrote " + ", ".join(str(p) for p in paths), err=True)
+
+
 @main.command()
 @click.argument("log", type=click.Path(exists=True, dir_okay=False))
 @click.option("--rig", "rig_file", default="rigs/linear-axes.toml", show_default=True,
