@@ -134,14 +134,18 @@ def emulate(rig_kind: str, rig_file: str, bus: str | None, lockstep: bool, durat
 @click.option("--resume", type=click.Path(exists=True, dir_okay=False), default=None,
               help="resume a protocol session from this recording's last completed trial")
 @click.option("--fifo", type=int, default=0, help="real time only: SCHED_FIFO priority (root), 0 = off")
+@click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:]PORT",
+              help="serve the session live to Foxglove (WebSocket; --live alone: 127.0.0.1:8765)")
+@click.option("--lsl", is_flag=True, help="publish Lab Streaming Layer outlets (channels, events as markers)")
 def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | None, out: str | None,
-        bus: str | None, resume: str | None, fifo: int) -> None:
+        bus: str | None, resume: str | None, fifo: int, live: str | None, lsl: bool) -> None:
     """Run WHAT on a rig: 'admittance' (free admittance control) or a protocol file.
 
     Ctrl-C, SIGTERM or the key 'e' stop the rig safely (quick stop, disable).
     """
     cfg = _load(rig_file, bus)
     command = " ".join(["hicdev", *sys.argv[1:]])
+    live = _live_options(live)
     if what == "admittance":
         from hicdev.devices import DeviceError
         from hicdev.recording.background import RecordingError
@@ -150,7 +154,8 @@ def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | N
 
         try:
             sess = run_admittance(cfg, duration, lockstep=lockstep, seed=seed, out=out, command=command,
-                                  fifo_priority=fifo, on_session=lambda s: _estop_key_thread(s.safety))
+                                  fifo_priority=fifo, on_session=lambda s: _on_session(s, live),
+                                  live=live, lsl=lsl)
         except (BusError, ConfigError) as exc:
             raise click.ClickException(str(exc)) from None
         except DeviceError as exc:
@@ -176,12 +181,38 @@ def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | N
     from hicdev.recording.background import RecordingError
     from hicdev.wire.bus import BusError
 
+    if live is not None:
+        from hicdev.live.foxglove import LAYOUT
+
+        click.echo(f"live view: open Foxglove, connect to ws://{live.host}:{live.port} (Foxglove WebSocket); "
+                   f"layout: {LAYOUT}", err=True)
     try:
-        run_protocol_cli(what, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command)
+        run_protocol_cli(what, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command,
+                         live=live, lsl=lsl)
     except (BusError, ConfigError) as exc:
         raise click.ClickException(str(exc)) from None
     except (DeviceError, RecordingError) as exc:
         raise click.ClickException(f"session ended with the drives disabled: {exc}") from None
+
+
+def _live_options(text: str | None):
+    if text is None:
+        return None
+    from hicdev.live import LiveOptions
+
+    try:
+        return LiveOptions.parse(text)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--live") from None
+
+
+def _on_session(sess, live) -> None:
+    _estop_key_thread(sess.safety)
+    if live is not None:
+        from hicdev.live.foxglove import LAYOUT
+
+        pub = sess.live.publishers[0]
+        click.echo(f"live view: open Foxglove, connect to {pub.url} (Foxglove WebSocket); layout: {LAYOUT}", err=True)
 
 
 @main.command()

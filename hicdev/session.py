@@ -38,7 +38,7 @@ class Session:
     def __init__(self, config: RigConfig, *, lockstep: bool = True, seed: int | None = None,
                  out: str | Path | None = None, participant=None, command: str = "",
                  fifo_priority: int = 0, extra_metadata: dict | None = None, recorder=None,
-                 background_recorder: bool = True):
+                 background_recorder: bool = True, live=None, lsl: bool = False):
         if lockstep and not (config.rig.emulated or config.rig.emulator_peer):
             # Lockstep sends SYNC as fast as answers come: never at real drives.
             raise ConfigError(f"{config.source or '<rig>'}: rig.emulated: lockstep runs need an emulated rig "
@@ -61,7 +61,12 @@ class Session:
             else:
                 self.recorder = Recorder(str(out), metadata=metadata)
         self.closed = False
+        frame_taps = [self.recorder.frame] if self.recorder is not None else []
         try:
+            self.live = self._live_tee(live, lsl)
+            if self.live is not None:  # the recorder's calls go through the tee, its frames stay tapped directly
+                self.recorder = self.live
+                frame_taps.append(self.live.frame)
             self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
         except BaseException:
             if self.recorder is not None:  # no rig, no recording: leave no writer process behind
@@ -74,9 +79,7 @@ class Session:
         else:
             t0 = time.monotonic()
             self.rig.port.now = lambda: time.monotonic() - t0
-        rec = self.recorder
-        if rec is not None:
-            self.rig.port.taps.append(rec.frame)
+        self.rig.port.taps.extend(frame_taps)
         lim = config.limits
         self.safety = SafetySupervisor(self.rig.axes, lim.workspace, lim.max_force, lim.max_velocity,
                                        on_event=self._event)
@@ -84,6 +87,30 @@ class Session:
         period = config.period
         self.clock = LockstepClock(period) if lockstep else RealTimeClock(period, fifo_priority=fifo_priority)
         self.loop: ControlLoop | None = None
+
+    def _live_tee(self, live, lsl: bool):
+        """The live streams asked for (``live``: a LiveOptions for Foxglove; ``lsl``), in front of the recorder."""
+        if live is None and not lsl:
+            return None
+        from hicdev.live import LiveTee
+
+        publishers, what = [], ""
+        try:
+            if live is not None:
+                from hicdev.live.foxglove import FoxglovePublisher
+
+                what = f"the Foxglove WebSocket server on {live.host}:{live.port}"
+                publishers.append(FoxglovePublisher(live, name=f"hicdev {self.config.rig.name}"))
+            if lsl:
+                from hicdev.live.lsl import LslPublisher
+
+                what = "the LSL outlets"
+                publishers.append(LslPublisher(1.0 / self.config.period, source=f"hicdev-{self.config.rig.name}"))
+        except Exception as exc:
+            for p in publishers:
+                p.close()
+            raise ConfigError(f"cannot start {what}: {exc}") from exc
+        return LiveTee(self.recorder, publishers)
 
     def _metadata(self, command: str, extra: dict | None) -> dict:
         cfg = self.config
@@ -176,13 +203,13 @@ def estop_on_signals(safety: SafetySupervisor):
 
 def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True, seed: int | None = None,
                    out=None, participant=None, command: str = "", fifo_priority: int = 0,
-                   stop_after_safety: float = 0.1, on_session=None):
+                   stop_after_safety: float = 0.1, on_session=None, live=None, lsl: bool = False):
     """An admittance session: bring up, run ``duration`` s (or until a stop), close. Returns the session.
 
     ``on_session(session)`` is called before bring-up (the CLI hooks its E-stop key there).
     """
     sess = Session(config, lockstep=lockstep, seed=seed, out=out, participant=participant,
-                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority)
+                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority, live=live, lsl=lsl)
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
     with estop_on_signals(sess.safety):
         try:

@@ -16,6 +16,7 @@ FORBIDDEN = {
     "analysis": {"drivers", "emulators", "controllers", "experiment", "session", "rig"},
     "controllers": {"drivers", "emulators", "wire", "rig", "experiment"},
     "wire": {"drivers", "emulators", "models", "controllers", "experiment", "analysis", "session", "rig"},
+    "live": {"wire", "drivers", "emulators", "models", "controllers", "experiment", "analysis", "session", "rig"},
 }
 
 

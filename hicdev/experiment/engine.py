@@ -392,7 +392,7 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
                  seed: int | None = None, out: str | Path | None = None, resume: str | Path | None = None,
                  command: str = "", progress: Progress | None = None, fifo_priority: int = 0,
                  stop_after_safety: float = 0.1, max_trials: int | None = None,
-                 participant=None) -> ProtocolRun:
+                 participant=None, live=None, lsl: bool = False) -> ProtocolRun:
     """Run a protocol (or the rest of a session) on the rig of ``cfg``; returns when it ends.
 
     Everything that can be refused is refused before the session is built.
@@ -413,7 +413,7 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
                                                  cfg)}
     sess = Session(cfg, lockstep=lockstep, seed=seeds.emulator_seed(seed, part), out=out,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority, extra_metadata=md,
-                   participant=participant)
+                   participant=participant, live=live, lsl=lsl)
     app = None
     w0 = time.perf_counter()
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
@@ -478,7 +478,8 @@ def format_summary(run: ProtocolRun, rig_file: str, protocol_file: str) -> list[
 
 
 def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | None, out: str | None,
-                     resume: str | None, command: str, stream: TextIO | None = None) -> ProtocolRun:
+                     resume: str | None, command: str, stream: TextIO | None = None, live=None,
+                     lsl: bool = False) -> ProtocolRun:
     """``hicdev run PROTOCOL --rig FILE ...``: progress on stderr, a final summary, exit 1 if incomplete."""
     import click
 
@@ -493,7 +494,7 @@ def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | N
         progress = Progress(proto.name, total, stream=stream)
         progress.blocks = proto.task.blocks if proto.task.kind == "dynamic" else len(proto.task.positions)
         run = run_protocol(proto, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume,
-                           command=command, progress=progress)
+                           command=command, progress=progress, live=live, lsl=lsl)
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from None
     except DeviceError as exc:

@@ -463,6 +463,20 @@ def encode_event(t: float, kind: str, fields: dict[str, Any]) -> tuple[int, byte
         raise TypeError(f"event {kind!r}: {exc}") from None
 
 
+def encode_frames(rows: Sequence[tuple[float, int, bytes, bool]]) -> tuple[list[int], bytes]:
+    """One /can/frames message of (t, id, data, received) rows: (times in ns, JSON payload)."""
+    ts, ids, datas, rxs = zip(*rows)
+    t_ns = list(map(round, map(_E9, ts)))
+    try:
+        payload = '{"t_ns":[%s],"id":[%s],"data":["%s"],"rx":[%s]}' % (
+            ",".join(map(str, t_ns)), ",".join(map(str, ids)), '","'.join(map(_hex, datas)),
+            ",".join(map(_BOOL.__getitem__, rxs)))
+    except (TypeError, AttributeError) as exc:
+        raise TypeError(f"{schemas.FRAMES_TOPIC}: a frame is not (t float, id int, data bytes, received bool): "
+                        f"{exc}") from None
+    return t_ns, payload.encode()
+
+
 class Recorder:
     """One run, one MCAP file. See the module docstring and docs/recording.md."""
 
@@ -577,16 +591,8 @@ class Recorder:
         if not rows:
             return
         self._reset_frames()
-        ts, ids, datas, rxs = zip(*rows)
-        t_ns = list(map(round, map(_E9, ts)))
-        try:
-            payload = '{"t_ns":[%s],"id":[%s],"data":["%s"],"rx":[%s]}' % (
-                ",".join(map(str, t_ns)), ",".join(map(str, ids)), '","'.join(map(_hex, datas)),
-                ",".join(map(_BOOL.__getitem__, rxs)))
-        except (TypeError, AttributeError) as exc:
-            raise TypeError(f"{schemas.FRAMES_TOPIC}: a frame is not (t float, id int, data bytes, received bool): "
-                            f"{exc}") from None
-        self._w.add_messages(self._frames_id, [t_ns[0]], [payload.encode()], self._frames_seq, [t_ns[-1]])
+        t_ns, payload = encode_frames(rows)
+        self._w.add_messages(self._frames_id, [t_ns[0]], [payload], self._frames_seq, [t_ns[-1]])
         self._frames_seq += 1
 
     def close(self) -> None:
