@@ -16,6 +16,12 @@ for hicdev the recorder process too). The machine stalls at random for up to
 alternating segments (``--segment`` seconds each, ``--seconds`` in all for
 each loop) and the statistics pool each loop's segments.
 Goals (issue 2): hicdev p99 <= 1.5x bare p99, CPU share <= 2x bare.
+
+``--live``: instead of bare against hicdev, hicdev with the live view on against
+hicdev with it off, in alternating segments of the same run. "On" is the
+Foxglove WebSocket server (``--live`` of ``hicdev run``) with a client in another
+process subscribed to every topic (bench/foxglove_client.py). Goal (issue 14):
+p99 and CPU share at most 10 % worse (ratios <= 1.10).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import argparse
 import os
 import struct
+import subprocess
 import sys
 import tempfile
 import threading
@@ -33,6 +40,7 @@ import numpy as np
 
 from hicdev.config import load_rig
 from hicdev.controllers.loop import RealTimeClock
+from hicdev.live import LiveOptions
 from hicdev.session import run_admittance
 
 
@@ -80,13 +88,26 @@ def bare_loop(seconds: float, period: float = 0.001, fifo: int = 0) -> dict:
             "wall": wall, "cpu": cpu, "span": clock.t_last - clock.t_first, "cycles": clock.n}
 
 
-def hicdev_loop(seconds: float, cfg, fifo: int = 0) -> dict:
+def hicdev_loop(seconds: float, cfg, fifo: int = 0, live: bool = False) -> dict:
     out = os.path.join(tempfile.mkdtemp(), "rt.mcap")
-    sess = run_admittance(cfg, seconds, lockstep=False, seed=1, out=out, fifo_priority=fifo)
+    client = []
+
+    def watch(sess) -> None:  # a viewer subscribed to every topic, in its own process
+        url = sess.live.publishers[0].url
+        client.append(subprocess.Popen([sys.executable, os.path.join(os.path.dirname(__file__), "foxglove_client.py"),
+                                        url], stdout=subprocess.PIPE, text=True))
+
+    sess = run_admittance(cfg, seconds, lockstep=False, seed=1, out=out, fifo_priority=fifo,
+                          live=LiveOptions("127.0.0.1", 0) if live else None, on_session=watch if live else None)
     s, clock = sess.loop.stats, sess.clock
-    return {"errors": clock.errors[: clock.n].copy(), "overruns": clock.overruns, "late": s.late_answers,
-            "wall": s.wall_s, "cpu": s.cpu_s + sess.recorder.child_cpu_s, "span": clock.t_last - clock.t_first,
-            "cycles": clock.n, "stop": sess.safety.stop}
+    res = {"errors": clock.errors[: clock.n].copy(), "overruns": clock.overruns, "late": s.late_answers,
+           "wall": s.wall_s, "cpu": s.cpu_s + sess.recorder.child_cpu_s, "span": clock.t_last - clock.t_first,
+           "cycles": clock.n, "stop": sess.safety.stop}
+    if live:
+        client[0].terminate()
+        res["received"] = int(client[0].communicate(timeout=10)[0].strip() or 0)
+        res["dropped"] = sess.live.dropped_messages
+    return res
 
 
 def pool(parts: list[dict]) -> dict:
@@ -111,8 +132,11 @@ def main() -> None:
     ap.add_argument("--segment", type=float, default=10.0, help="seconds per alternating segment")
     ap.add_argument("--rig", default="rigs/linear-axes.toml")
     ap.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority for both loops (root), 0 = off")
+    ap.add_argument("--live", action="store_true", help="hicdev with the live view on against off (issue 14)")
     args = ap.parse_args()
     cfg = load_rig(args.rig)
+    if args.live:
+        return live_main(args, cfg)
     bare, hic = [], []
     for i in range(max(1, round(args.seconds / args.segment))):
         bare.append(bare_loop(args.segment, fifo=args.fifo))
@@ -129,6 +153,27 @@ def main() -> None:
     print(f"RESULT real time {args.seconds:.0f} s per loop at 1 kHz ({args.segment:.0f} s segments, alternating): "
           f"p99 ratio {r99:.2f} (goal <= 1.5), CPU ratio {rcpu:.2f} (goal <= 2.0)")
     sys.exit(0)
+
+
+def live_main(args, cfg) -> None:
+    off, on = [], []
+    for i in range(max(1, round(args.seconds / args.segment))):
+        off.append(hicdev_loop(args.segment, cfg, fifo=args.fifo))
+        on.append(hicdev_loop(args.segment, cfg, fifo=args.fifo, live=True))
+        for name, r in (("off", off[-1]), ("on", on[-1])):
+            if r["stop"] is not None:
+                print(f"segment {i + 1}: live {name} ended with a safety stop: {r['stop']}")
+        print(f"segment {i + 1}: live off p99 {np.percentile(np.abs(off[-1]['errors']), 99) * 1e6:.0f} us, "
+              f"on p99 {np.percentile(np.abs(on[-1]['errors']), 99) * 1e6:.0f} us, the client received "
+              f"{on[-1]['received']} messages, dropped {on[-1]['dropped']}", flush=True)
+    a, b = pool(off), pool(on)
+    print(fmt("off", a))
+    print(fmt("on", b))
+    r99 = b["p99_error_us"] / a["p99_error_us"]
+    rcpu = b["cpu_share"] / a["cpu_share"]
+    print(f"RESULT live view {args.seconds:.0f} s per mode at 1 kHz ({args.segment:.0f} s segments, alternating): "
+          f"p99 ratio {r99:.2f} (goal <= 1.10), CPU ratio {rcpu:.2f} (goal <= 1.10); client received "
+          f"{sum(r['received'] for r in on)} messages, dropped {sum(r['dropped'] for r in on)}")
 
 
 if __name__ == "__main__":

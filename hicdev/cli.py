@@ -344,7 +344,7 @@ def analyze() -> None:
 @click.argument("static_rec", metavar="STATIC")
 @click.argument("dynamic_rec", metavar="DYNAMIC")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False), default=None,
-              help="folder for the PNG plots (jerk_esd.png, endpoint_ellipses.png)")
+              help="folder for the HTML report (index.html), its tables (CSV, tables.json) and figures (PNG)")
 @click.option("--json", "as_json", is_flag=True, help="print only the JSON object of the results")
 @click.option("--arm-lengths", nargs=2, type=float, default=None, metavar="L1 L2",
               help="participant upper-arm and forearm lengths, m (default: the recording's ground truth)")
@@ -363,15 +363,20 @@ def analyze_impedance(static_rec: str, dynamic_rec: str, report_dir: str | None,
     try:
         static = read_session(static_rec.split(","))
         dynamic = read_session(dynamic_rec.split(","))
-        rep = analyze_sessions(static, dynamic, arm_lengths=arm_lengths, report_dir=report_dir)
+        rep = analyze_sessions(static, dynamic, arm_lengths=arm_lengths)
+        page = None
+        if report_dir:
+            from hicdev.analysis.report_html import write_html_report
+
+            page = write_html_report(rep, report_dir, " ".join(["hicdev", *sys.argv[1:]]))
     except (RecordingError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
+    if page is not None:
+        click.echo(f"report: {page}", err=True)
     if as_json:
         click.echo(json.dumps(report_json(rep)))
         return
     click.echo(format_tables(rep), nl=False)
-    if report_dir:
-        click.echo(f"plots: {report_dir}/jerk_esd.png, {report_dir}/endpoint_ellipses.png", err=True)
 
 
 if __name__ == "__main__":

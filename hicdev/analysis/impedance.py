@@ -336,6 +336,8 @@ class SessionResult:
     n_trials: int
     n_perturbed: int
     arm: ArmGeometry
+    #: true variational dynamics per perturbed trial (perturbed minus twin), when there are twins
+    truth: list[Variational] | None = None
 
     @property
     def primary(self) -> MethodResult:
@@ -618,7 +620,7 @@ def analyze_dynamic(
         results[method] = _dynamic_method_result(
             method, method_pi, fits, variational, truth, truth_ne, d_true, k_true, window
         )
-    return DynamicResult(cutoffs, esd, results, T_est, fs, len(trials), n_p, arm)
+    return DynamicResult(cutoffs, esd, results, T_est, fs, len(trials), n_p, arm, truth)
 
 
 def _dynamic_method_result(

@@ -4,7 +4,10 @@
   with the high-pass cut-offs as vertical lines (Fig. 4.5);
 - :func:`plot_endpoint_ellipses`: endpoint ellipses of the Cartesian inertia, damping and
   stiffness M_x, D_x, K_x (eqs. 2.29-2.31) derived from pi, D_q and K_q (Fig. 4.10);
-- :func:`write_report_plots`: both as PNGs into a folder.
+- :func:`plot_ellipses`: the same for several estimates and the truth, with a legend;
+- :func:`plot_nrmse_time`: NRMSE of the variational dynamics over the time since the
+  perturbation onset per method (Fig. 4.6);
+- :func:`write_report_plots`: the ESDs and ellipses as PNGs into a folder.
 """
 
 from __future__ import annotations
@@ -63,29 +66,73 @@ def plot_endpoint_ellipses(
     positions: Sequence[Sequence[float]],
     path: str | Path,
 ) -> Path:
-    """Fig. 4.10: M_x, D_x, K_x ellipses centred on each hand position (one panel each)."""
+    """Fig. 4.10: M_x, D_x, K_x ellipses of one estimate centred on each hand position."""
+    return plot_ellipses({"estimate": (pi, D_q, K_q)}, arm, positions, path)
+
+
+def plot_ellipses(
+    estimates: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    arm: ArmGeometry | Sequence[float],
+    positions: Sequence[Sequence[float]],
+    path: str | Path,
+    truth: str | None = None,
+) -> Path:
+    """Fig. 4.10 comparing estimates: label -> (pi, D_q, K_q); the ``truth`` label is drawn black and
+    solid, every other label in its own colour, dashed. One scale per panel for all of them."""
     arm = as_arm(arm)
     positions = np.atleast_2d(np.asarray(positions, dtype=float))
     q = inverse_kinematics(positions, arm)
-    panels = (
-        ("inertia $M_x$", cartesian_matrix(inertia_matrix(q, pi), q, arm), "kg"),
-        ("damping $D_x$", cartesian_matrix(np.broadcast_to(D_q, q.shape[:-1] + (2, 2)), q, arm), "N s/m"),
-        ("stiffness $K_x$", cartesian_matrix(np.broadcast_to(K_q, q.shape[:-1] + (2, 2)), q, arm), "N/m"),
-    )
-    fig = Figure(figsize=(11, 4), layout="constrained")
+    fig = Figure(figsize=(12, 4.6), layout="constrained")
     spacing = np.min(np.ptp(positions, axis=0)[np.ptp(positions, axis=0) > 0], initial=0.1)
-    for k, (title, mats, unit) in enumerate(panels):
+    names = (("inertia $M_x$", "kg"), ("damping $D_x$", "N s/m"), ("stiffness $K_x$", "N/m"))
+    mats = {label: (cartesian_matrix(inertia_matrix(q, pi), q, arm),
+                    cartesian_matrix(np.broadcast_to(D, q.shape[:-1] + (2, 2)), q, arm),
+                    cartesian_matrix(np.broadcast_to(K, q.shape[:-1] + (2, 2)), q, arm))
+            for label, (pi, D, K) in estimates.items()}
+    colours = iter(["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"])
+    style = {label: (dict(color="k", linestyle="-", linewidth=2.0) if label == truth
+                     else dict(color=next(colours), linestyle="--", linewidth=1.3)) for label in estimates}
+    for k, (title, unit) in enumerate(names):
         ax = fig.add_subplot(1, 3, k + 1)
-        largest = max(np.abs(np.linalg.eigvalsh(0.5 * (m + m.T))).max() for m in mats)
+        largest = max(np.abs(np.linalg.eigvalsh(0.5 * (m + np.swapaxes(m, -1, -2)))).max()
+                      for ms in mats.values() for m in [ms[k]])
         scale = 0.4 * spacing / largest  # the largest semi-axis spans 40 % of the spacing
-        for centre, m in zip(positions, mats):
-            outline = centre + scale * ellipse_points(m)
-            ax.plot(outline[:, 0], outline[:, 1])
-            ax.plot(*centre, "k+")
+        for label, ms in mats.items():
+            for i, (centre, m) in enumerate(zip(positions, ms[k])):
+                outline = centre + scale * ellipse_points(m)
+                ax.plot(outline[:, 0], outline[:, 1], label=label if i == 0 else None, **style[label])
+        ax.plot(positions[:, 0], positions[:, 1], "k+", label="hand position")
         ax.set_aspect("equal")
-        ax.set_title(f"{title} (1 m = {1 / scale:.3g} {unit})")
+        ax.set_title(f"{title}\n(1 m on the plot = {1 / scale:.3g} {unit})", fontsize=10)
         ax.set_xlabel("$x_1$ [m]")
         ax.set_ylabel("$x_2$ [m]")
+        ax.legend(fontsize=7, loc="best")
+    return _save(fig, Path(path))
+
+
+NRMSE_PANELS = (("dx", r"$\delta x$"), ("dxd", r"$\delta \dot x$"), ("dxdd", r"$\delta \ddot x$"),
+                ("du_ext", r"$\delta u_{ext}$"))
+
+
+def plot_nrmse_time(estimated: dict[str, Sequence], truth: Sequence, fs: float, path: str | Path) -> Path:
+    """Fig. 4.6: NRMSE (eq. 4.28) of each method's variational dynamics against the true ones over
+    the time since the perturbation onset; mean over perturbed trials with a band of +- 1 SD."""
+    from .metrics import nrmse
+
+    fig = Figure(figsize=(11, 6), layout="constrained")
+    for k, (attr, name) in enumerate(NRMSE_PANELS):
+        ax = fig.add_subplot(2, 2, k + 1)
+        for method, variationals in estimated.items():
+            curves = 100.0 * np.array([nrmse(getattr(t, attr), getattr(e, attr)) for e, t in zip(variationals, truth)])
+            t_ms = np.arange(curves.shape[1]) / fs * 1e3
+            mean, sd = curves.mean(axis=0), curves.std(axis=0)
+            (line,) = ax.plot(t_ms, mean, label=f"{method} (mean)")
+            ax.fill_between(t_ms, mean - sd, mean + sd, color=line.get_color(), alpha=0.2, label=f"{method} ± 1 SD")
+        ax.set_title(f"NRMSE of {name}")
+        ax.set_yscale("log")  # the methods differ by orders of magnitude (ERD in position)
+        ax.set_xlabel("time since perturbation onset [ms]")
+        ax.set_ylabel("NRMSE [%] (log scale)")
+        ax.legend(fontsize=7)
     return _save(fig, Path(path))
 
 

@@ -91,6 +91,8 @@ class SessionData:
     true_K: np.ndarray | None = None
     incomplete: list[int] = field(default_factory=list)
     force_lag_s: float = 0.0         # how far /force lags /axes (protocol metadata), s
+    seed: str = ""                   # the protocol's seed (protocol metadata)
+    versions: dict[str, str] = field(default_factory=dict)  # software that recorded it (first part)
 
     @property
     def perturbed(self) -> list[Trial]:
@@ -329,7 +331,8 @@ def read_session(paths: str | Path | Sequence[str | Path]) -> SessionData:
         admittance, [positions[g] for g in sorted(positions)], truth,
         np.array(d_true, dtype=float) if have_truth and d_true else None,
         np.array(k_true, dtype=float) if have_truth and k_true else None,
-        sorted(incomplete - set(chosen)), float(md0.get("force_lag_s", 0.0)),
+        sorted(incomplete - set(chosen)), float(md0.get("force_lag_s", 0.0)), md0.get("seed", ""),
+        dict(parts[0].rec.metadata.get("versions", {})),
     )
 
 
