@@ -173,6 +173,7 @@ def run(what: str, rig_file: str, duration: float, lockstep: bool, seed: int | N
         if sess.safety.stop:
             st = sess.safety.stop
             click.echo(f"SAFETY STOP at t = {st.time:.3f} s: {st.cause}: {st.message}", err=True)
+        _live_summary(sess)
         if out:
             click.echo(f"recording: {out}", err=True)
         return
@@ -204,6 +205,16 @@ def _live_options(text: str | None):
         return LiveOptions.parse(text)
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--live") from None
+
+
+def _live_summary(sess) -> None:
+    tee = getattr(sess, "live", None)
+    if tee is None:
+        return
+    click.echo(f"live: {tee.published_batches} batches sent, {tee.dropped_batches} dropped "
+               f"({tee.dropped_messages} messages) because a stream was behind", err=True)
+    for err in tee.errors:
+        click.echo(f"live stream stopped: {err}", err=True)
 
 
 def _on_session(sess, live) -> None:

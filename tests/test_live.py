@@ -266,3 +266,36 @@ def test_run_live_on_the_command_line_says_where_to_connect_and_refuses_a_bad_ad
     assert "foxglove-layout.json" in res.output and out.stat().st_size > 0
     bad = CliRunner().invoke(main, ["run", "admittance", "--rig", str(RIG), "--lockstep", "--live", "host:port"])
     assert bad.exit_code == 2 and "give [HOST:]PORT" in bad.output
+
+
+def test_a_protocol_session_streams_its_trial_and_phase_events(tmp_path, monkeypatch):
+    from hicdev.experiment.engine import run_protocol
+    from hicdev.experiment.schema import parse_protocol
+    from test_analyze_cli import ARM_RIG, DYNAMIC
+
+    seen = []
+
+    class Watch:  # a publisher beside Foxglove: what the live thread hands out
+        def add_channel(self, topic, fields, description):
+            seen.append(("channel", topic))
+
+        def publish(self, batch):
+            seen.extend(("event", kind, fields.get("trial")) for _, kind, fields in batch.events)
+
+        def close(self):
+            pass
+
+    real = Session._live_tee
+
+    def with_watch(self, live, lsl):  # the Foxglove server as usual, and a watching publisher beside it
+        tee = real(self, live, lsl)
+        tee.publishers.append(Watch())
+        return tee
+
+    monkeypatch.setattr(Session, "_live_tee", with_watch)
+    run = run_protocol(parse_protocol(DYNAMIC, "d.toml"), load_rig(ARM_RIG), lockstep=True, seed=3,
+                       out=tmp_path / "p.mcap", max_trials=1, live=LiveOptions("127.0.0.1", 0))
+    assert run.session.live.errors == [] and run.session.live.published_batches > 0
+    assert ("channel", "/axes") in seen
+    kinds = [(k, trial) for tag, k, trial in (e for e in seen if e[0] == "event")]
+    assert ("trial.start", 1) in kinds and any(k.startswith("phase.") and t == 1 for k, t in kinds)
