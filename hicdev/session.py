@@ -49,6 +49,7 @@ class Session:
         self.config = config
         self.lockstep = lockstep
         self.seed = config.emulator.seed
+        publishers = self._live_publishers(live, lsl)  # first: a port in use costs no recording file
         self.recorder = recorder
         if self.recorder is None and out is not None:
             # Encoding and writing in a child process keeps them off the control thread.
@@ -56,17 +57,24 @@ class Session:
             from hicdev.recording.background import BackgroundRecorder
 
             metadata = self._metadata(command, extra_metadata)
-            if background_recorder:
-                self.recorder = BackgroundRecorder(str(out), metadata=metadata, wait_when_behind=lockstep)
-            else:
-                self.recorder = Recorder(str(out), metadata=metadata)
+            try:
+                if background_recorder:
+                    self.recorder = BackgroundRecorder(str(out), metadata=metadata, wait_when_behind=lockstep)
+                else:
+                    self.recorder = Recorder(str(out), metadata=metadata)
+            except BaseException:
+                for p in publishers:
+                    p.close()
+                raise
         self.closed = False
         frame_taps = [self.recorder.frame] if self.recorder is not None else []
+        self.live = None
+        if publishers:  # the recorder's calls go through the tee; the recorder still taps its frames itself
+            from hicdev.live import LiveTee
+
+            self.recorder = self.live = LiveTee(self.recorder, publishers)
+            frame_taps.append(self.live.frame)
         try:
-            self.live = self._live_tee(live, lsl)
-            if self.live is not None:  # the recorder's calls go through the tee, its frames stay tapped directly
-                self.recorder = self.live
-                frame_taps.append(self.live.frame)
             self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
         except BaseException:
             if self.recorder is not None:  # no rig, no recording: leave no writer process behind
@@ -88,12 +96,8 @@ class Session:
         self.clock = LockstepClock(period) if lockstep else RealTimeClock(period, fifo_priority=fifo_priority)
         self.loop: ControlLoop | None = None
 
-    def _live_tee(self, live, lsl: bool):
-        """The live streams asked for (``live``: a LiveOptions for Foxglove; ``lsl``), in front of the recorder."""
-        if live is None and not lsl:
-            return None
-        from hicdev.live import LiveTee
-
+    def _live_publishers(self, live, lsl: bool) -> list:
+        """The live streams asked for: ``live`` (a LiveOptions) a Foxglove server, ``lsl`` LSL outlets."""
         publishers, what = [], ""
         try:
             if live is not None:
@@ -110,7 +114,7 @@ class Session:
             for p in publishers:
                 p.close()
             raise ConfigError(f"cannot start {what}: {exc}") from exc
-        return LiveTee(self.recorder, publishers)
+        return publishers
 
     def _metadata(self, command: str, extra: dict | None) -> dict:
         cfg = self.config

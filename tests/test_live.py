@@ -285,17 +285,32 @@ def test_a_protocol_session_streams_its_trial_and_phase_events(tmp_path, monkeyp
         def close(self):
             pass
 
-    real = Session._live_tee
+    real = Session._live_publishers
 
     def with_watch(self, live, lsl):  # the Foxglove server as usual, and a watching publisher beside it
-        tee = real(self, live, lsl)
-        tee.publishers.append(Watch())
-        return tee
+        return [*real(self, live, lsl), Watch()]
 
-    monkeypatch.setattr(Session, "_live_tee", with_watch)
+    monkeypatch.setattr(Session, "_live_publishers", with_watch)
     run = run_protocol(parse_protocol(DYNAMIC, "d.toml"), load_rig(ARM_RIG), lockstep=True, seed=3,
                        out=tmp_path / "p.mcap", max_trials=1, live=LiveOptions("127.0.0.1", 0))
     assert run.session.live.errors == [] and run.session.live.published_batches > 0
     assert ("channel", "/axes") in seen
     kinds = [(k, trial) for tag, k, trial in (e for e in seen if e[0] == "event")]
     assert ("trial.start", 1) in kinds and any(k.startswith("phase.") and t == 1 for k, t in kinds)
+
+
+def test_a_live_port_in_use_is_one_line_and_leaves_no_recording(tmp_path):
+    from click.testing import CliRunner
+
+    from hicdev.cli import main
+
+    sess = Session(load_rig(RIG), lockstep=True, out=None, live=LiveOptions("127.0.0.1", 0))
+    try:
+        port = sess.live.publishers[0].port
+        out = tmp_path / "never.mcap"
+        res = CliRunner().invoke(main, ["run", "admittance", "--rig", str(RIG), "--lockstep", "--duration", "0.1",
+                                        "--out", str(out), "--live", f"127.0.0.1:{port}"])
+    finally:
+        sess.close()
+    assert res.exit_code == 1 and "cannot start the Foxglove WebSocket server on 127.0.0.1:" in res.output
+    assert "Traceback" not in res.output and not out.exists()
