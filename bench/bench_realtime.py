@@ -107,6 +107,7 @@ def hicdev_loop(seconds: float, cfg, fifo: int = 0, live: bool = False) -> dict:
         client[0].terminate()
         res["received"] = int(client[0].communicate(timeout=10)[0].strip() or 0)
         res["dropped"] = sess.live.dropped_messages
+        res["live_cpu"] = sess.live.thread_cpu_s
     return res
 
 
@@ -173,7 +174,8 @@ def live_main(args, cfg) -> None:
     rcpu = b["cpu_share"] / a["cpu_share"]
     print(f"RESULT live view {args.seconds:.0f} s per mode at 1 kHz ({args.segment:.0f} s segments, alternating): "
           f"p99 ratio {r99:.2f} (goal <= 1.10), CPU ratio {rcpu:.2f} (goal <= 1.10); client received "
-          f"{sum(r['received'] for r in on)} messages, dropped {sum(r['dropped'] for r in on)}")
+          f"{sum(r['received'] for r in on)} messages, dropped {sum(r['dropped'] for r in on)}; the publishing thread "
+          f"used {100 * sum(r['live_cpu'] for r in on) / sum(r['wall'] for r in on):.1f} % of a core")
 
 
 if __name__ == "__main__":

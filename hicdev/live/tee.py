@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -96,6 +97,7 @@ class LiveTee:
         self.dropped_batches = 0
         self.dropped_messages = 0
         self.published_batches = 0
+        self.thread_cpu_s = 0.0
         self.errors: list[str] = []
         self.closed = False
         self._taps: list[_Tap] = []
@@ -170,6 +172,7 @@ class LiveTee:
         while True:
             batch = self._q.get()
             if batch is None:
+                self.thread_cpu_s = time.thread_time()  # what publishing cost, for the benchmark
                 return
             for p in list(self.publishers):
                 try:
