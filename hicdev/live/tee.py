@@ -91,6 +91,8 @@ class LiveTee:
     None) and, batched every ``interval`` s of control time, to ``publishers`` on a background thread."""
 
     def __init__(self, inner, publishers: list[Publisher], *, interval: float = 0.02, max_queue: int = 100):
+        # ``interval`` must not exceed the recorder's flush interval (0.05 s): a tap follows the
+        # recorder's buffers across one flush between two collections, not across two.
         self.inner = inner
         self.publishers = list(publishers)
         self.interval = interval
