@@ -94,12 +94,14 @@ def test_a_foxglove_client_receives_the_recordings_topics_and_messages_live(tmp_
         client.subscribe_all()
         client_thread = threading.Thread(target=client.receive_until_stopped, daemon=True)
         client_thread.start()
-        time.sleep(0.3)  # the server takes the subscription
-        sess.event("test.mark", n=1)
-        loop.run(1.0)
+        # The server takes the subscription in its own time: run until the messages come (or 10 s).
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and not {"/force", "/axes", "/events"} <= {m[0] for m in client.messages}:
+        while time.monotonic() < deadline:
+            sess.event("test.mark", n=1)
+            loop.run(0.2)
             time.sleep(0.05)
+            if {"/force", "/axes", "/events"} <= {m[0] for m in client.messages} and loop.t >= 1.0:
+                break
     finally:
         sess.close()
         if client_thread is not None:
