@@ -56,13 +56,15 @@ class FoxglovePublisher:
             if not ts:
                 continue
             ch, encoder = self._channels[topic]
+            if not ch.has_sinks():  # no viewer subscribed to this topic: do not encode it
+                continue
             log = ch.base.log
             for t, text in zip(ts, encoder._encode(ts, rows)):
                 log(text.encode(), t0 + round(t * 1e9))
         for t, kind, fields in batch.events:
             ns, payload = encode_event(t, kind, fields)
             self._events.base.log(payload, t0 + ns)
-        if batch.frames:
+        if batch.frames and self._frames.has_sinks():
             t_ns, payload = encode_frames(batch.frames)
             self._frames.base.log(payload, t0 + t_ns[0])
 
