@@ -201,8 +201,12 @@ def emulate(rig_kind: str, rig_file: str | None, bus: str | None, lockstep: bool
 @click.option("--resume", type=click.Path(exists=True, dir_okay=False), default=None,
               help="protocols only: resume the session from this recording's last completed trial")
 @click.option("--fifo", type=int, default=0, help="real time only: SCHED_FIFO priority (root), 0 = off")
+@click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:]PORT",
+              help="serve the session live to Foxglove (WebSocket; --live alone: 127.0.0.1:8765)")
+@click.option("--lsl", is_flag=True, help="publish Lab Streaming Layer outlets (channels, events as markers)")
 def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: int | None, out: str | None,
-        overwrite: bool, no_record: bool, bus: str | None, resume: str | None, fifo: int) -> None:
+        overwrite: bool, no_record: bool, bus: str | None, resume: str | None, fifo: int, live: str | None,
+        lsl: bool) -> None:
     """Run WHAT on a rig: 'admittance' (free admittance control) or a protocol (a file or a packaged name).
 
     Every run records: without --out the file is named after WHAT, the seed and
@@ -214,6 +218,7 @@ def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: 
     if no_record and out is not None:
         raise click.ClickException("--no-record and --out: give one of them")
     command = " ".join(["hicdev", *sys.argv[1:]])
+    live = _live_options(live)
     if what == "admittance":
         if resume is not None:
             raise click.ClickException("--resume: only a protocol session can be resumed; "
@@ -221,7 +226,8 @@ def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: 
         _check_duration(duration)
         cfg = _load(rig_file, bus)
         _run_admittance(cfg, 10.0 if duration is None else duration, lockstep, seed,
-                        None if no_record else out, overwrite, fifo, command, default_out=not no_record)
+                        None if no_record else out, overwrite, fifo, command, default_out=not no_record,
+                        live=live, lsl=lsl)
         return
     if duration is not None:
         raise click.ClickException("--duration: a protocol run lasts as long as its trials; leave --duration out "
@@ -237,9 +243,15 @@ def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: 
         path = resolve_protocol(what)
     except ConfigError as exc:
         raise click.ClickException(f"{exc} (or 'admittance')") from None
+    if live is not None:
+        from hicdev.live.foxglove import LAYOUT
+
+        click.echo(f"live view: open Foxglove, connect to ws://{live.host}:{live.port} (Foxglove WebSocket); "
+                   f"layout: {LAYOUT}", err=True)
     try:
         run_protocol_cli(path, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command,
-                         overwrite=overwrite, record=not no_record, estop_key=_estop_key_thread)
+                         overwrite=overwrite, record=not no_record, estop_key=_estop_key_thread,
+                         live=live, lsl=lsl)
     except (BusError, ConfigError) as exc:
         raise click.ClickException(str(exc)) from None
     except (DeviceError, RecordingError) as exc:
@@ -247,7 +259,7 @@ def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: 
 
 
 def _run_admittance(cfg, duration: float, lockstep: bool, seed: int | None, out: str | None, overwrite: bool,
-                    fifo: int, command: str, default_out: bool) -> None:
+                    fifo: int, command: str, default_out: bool, live=None, lsl: bool = False) -> None:
     import time
 
     from hicdev.console import StatusLine, banner
@@ -263,7 +275,7 @@ def _run_admittance(cfg, duration: float, lockstep: bool, seed: int | None, out:
 
     def on_session(s) -> None:
         click.echo(banner(f"admittance for {duration:g} s", cfg, out, lockstep, seed_used), err=True)
-        _estop_key_thread(s.safety)
+        _on_session(s, live)
 
     def make_status(s) -> StatusLine:
         status.append(StatusLine(s))
@@ -272,7 +284,7 @@ def _run_admittance(cfg, duration: float, lockstep: bool, seed: int | None, out:
     try:
         check_out(out, overwrite)
         sess = run_admittance(cfg, duration, lockstep=lockstep, seed=seed, out=out, command=command,
-                              fifo_priority=fifo, on_session=on_session, status=make_status)
+                              fifo_priority=fifo, on_session=on_session, status=make_status, live=live, lsl=lsl)
     except (BusError, ConfigError) as exc:
         raise click.ClickException(str(exc)) from None
     except DeviceError as exc:
@@ -290,6 +302,7 @@ def _run_admittance(cfg, duration: float, lockstep: bool, seed: int | None, out:
         if s.clock:
             click.echo("clock: " + ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}"
                                              for k, v in s.clock.items()), err=True)
+    _live_summary(sess)
     if sess.recorded:
         click.echo(f"recording: {out}", err=True)
     elif out:
@@ -298,6 +311,36 @@ def _run_admittance(cfg, duration: float, lockstep: bool, seed: int | None, out:
         st = sess.safety.stop
         click.echo(f"SAFETY STOP at t = {st.time:.3f} s: {st.cause}: {st.message}", err=True)
         sys.exit(EXIT_SAFETY_STOP)
+
+
+def _live_options(text: str | None):
+    if text is None:
+        return None
+    from hicdev.live import LiveOptions
+
+    try:
+        return LiveOptions.parse(text)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--live") from None
+
+
+def _live_summary(sess) -> None:
+    tee = getattr(sess, "live", None)
+    if tee is None:
+        return
+    click.echo(f"live: {tee.published_batches} batches sent, {tee.dropped_batches} dropped "
+               f"({tee.dropped_messages} messages) because a stream was behind", err=True)
+    for err in tee.errors:
+        click.echo(f"live stream stopped: {err}", err=True)
+
+
+def _on_session(sess, live) -> None:
+    _estop_key_thread(sess.safety)
+    if live is not None:
+        from hicdev.live.foxglove import LAYOUT
+
+        pub = sess.live.publishers[0]
+        click.echo(f"live view: open Foxglove, connect to {pub.url} (Foxglove WebSocket); layout: {LAYOUT}", err=True)
 
 
 @main.command()
@@ -361,6 +404,34 @@ def export_candump(recording: str, output: str | None, interface: str, strict: b
         click.echo(f"wrote {n} frames to {output}", err=True)
     else:
         write_candump(rec, sys.stdout, interface=interface)
+
+
+@export.command("parquet")
+@click.argument("recording", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False), required=True, help="folder to write")
+def export_parquet(recording: str, out_dir: str) -> None:
+    """Every channel of RECORDING as a Parquet file (units in the column metadata), events and frames too."""
+    from hicdev.recording.export import export_parquet as write
+
+    _export(lambda: write(recording, out_dir))
+
+
+@export.command("mat")
+@click.argument("recording", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False), required=True, help="folder to write")
+def export_mat(recording: str, out_dir: str) -> None:
+    """RECORDING as one MATLAB .mat file: a struct per channel, units, events, frames, metadata."""
+    from hicdev.recording.export import export_mat as write
+
+    _export(lambda: [write(recording, out_dir)])
+
+
+def _export(write) -> None:
+    try:
+        paths = write()
+    except (ValueError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo("wrote " + ", ".join(str(p) for p in paths), err=True)
 
 
 @main.command()
@@ -455,7 +526,7 @@ def analyze() -> None:
 @click.argument("static_rec", metavar="STATIC")
 @click.argument("dynamic_rec", metavar="DYNAMIC")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False), default=None,
-              help="folder for the PNG plots (jerk_esd.png, endpoint_ellipses.png)")
+              help="folder for the HTML report (index.html), its tables (CSV, tables.json) and figures (PNG)")
 @click.option("--json", "as_json", is_flag=True, help="print only the JSON object of the results")
 @click.option("--arm-lengths", nargs=2, type=float, default=None, metavar="L1 L2",
               help="participant upper-arm and forearm lengths, m (default: the recording's ground truth)")
@@ -476,15 +547,20 @@ def analyze_impedance(static_rec: str, dynamic_rec: str, report_dir: str | None,
         static = read_session(static_rec.split(","))
         dynamic = read_session(dynamic_rec.split(","))
         _tell(static.notes() + dynamic.notes(), strict)
-        rep = analyze_sessions(static, dynamic, arm_lengths=arm_lengths, report_dir=report_dir)
+        rep = analyze_sessions(static, dynamic, arm_lengths=arm_lengths)
+        page = None
+        if report_dir:
+            from hicdev.analysis.report_html import write_html_report
+
+            page = write_html_report(rep, report_dir, " ".join(["hicdev", *sys.argv[1:]]))
     except (RecordingError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
+    if page is not None:
+        click.echo(f"report: {page}", err=True)
     if as_json:
         click.echo(json.dumps(report_json(rep)))
         return
     click.echo(format_tables(rep), nl=False)
-    if report_dir:
-        click.echo(f"plots: {report_dir}/jerk_esd.png, {report_dir}/endpoint_ellipses.png", err=True)
 
 
 # the tools for the first hour at a real rig (hicdev/tools/commands.py)

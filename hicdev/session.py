@@ -60,7 +60,7 @@ class Session:
     def __init__(self, config: RigConfig, *, lockstep: bool = True, seed: int | None = None,
                  out: str | Path | None = None, participant=None, command: str = "",
                  fifo_priority: int = 0, extra_metadata: dict | None = None, recorder=None,
-                 background_recorder: bool = True):
+                 background_recorder: bool = True, live=None, lsl: bool = False):
         if lockstep and not (config.rig.emulated or config.rig.emulator_peer):
             # Lockstep sends SYNC as fast as answers come: never at real drives.
             raise ConfigError(f"{config.source or '<rig>'}: rig.emulated: lockstep runs need an emulated rig "
@@ -71,6 +71,7 @@ class Session:
         self.config = config
         self.lockstep = lockstep
         self.seed = config.emulator.seed
+        publishers = self._live_publishers(live, lsl)  # first: a port in use costs no recording file
         self.recorder = recorder
         self.out: Path | None = None      # where the recording ends up
         self._partial: Path | None = None  # where it is written until the first cycle has run
@@ -84,12 +85,24 @@ class Session:
             # fails before it (bus, bring-up) leaves an existing OUT untouched and no empty file.
             self.out = Path(out)
             self._partial = partial_path(self.out)
-            if background_recorder:
-                self.recorder = BackgroundRecorder(str(self._partial), metadata=metadata,
-                                                   wait_when_behind=lockstep)
-            else:
-                self.recorder = Recorder(str(self._partial), metadata=metadata)
+            try:
+                if background_recorder:
+                    self.recorder = BackgroundRecorder(str(self._partial), metadata=metadata,
+                                                       wait_when_behind=lockstep)
+                else:
+                    self.recorder = Recorder(str(self._partial), metadata=metadata)
+            except BaseException:
+                for p in publishers:
+                    p.close()
+                raise
         self.closed = False
+        frame_taps = [self.recorder.frame] if self.recorder is not None else []
+        self.live = None
+        if publishers:  # the recorder's calls go through the tee; the recorder still taps its frames itself
+            from hicdev.live import LiveTee
+
+            self.recorder = self.live = LiveTee(self.recorder, publishers)
+            frame_taps.append(self.live.frame)
         try:
             self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
         except BaseException:
@@ -103,9 +116,7 @@ class Session:
         else:
             t0 = time.monotonic()
             self.rig.port.now = lambda: time.monotonic() - t0
-        rec = self.recorder
-        if rec is not None:
-            self.rig.port.taps.append(rec.frame)
+        self.rig.port.taps.extend(frame_taps)
         lim = config.limits
         self.safety = SafetySupervisor(self.rig.axes, lim.workspace, lim.max_force, lim.max_velocity,
                                        on_event=self._event)
@@ -113,6 +124,26 @@ class Session:
         period = config.period
         self.clock = LockstepClock(period) if lockstep else RealTimeClock(period, fifo_priority=fifo_priority)
         self.loop: ControlLoop | None = None
+
+    def _live_publishers(self, live, lsl: bool) -> list:
+        """The live streams asked for: ``live`` (a LiveOptions) a Foxglove server, ``lsl`` LSL outlets."""
+        publishers, what = [], ""
+        try:
+            if live is not None:
+                from hicdev.live.foxglove import FoxglovePublisher
+
+                what = f"the Foxglove WebSocket server on {live.host}:{live.port}"
+                publishers.append(FoxglovePublisher(live, name=f"hicdev {self.config.rig.name}"))
+            if lsl:
+                from hicdev.live.lsl import LslPublisher
+
+                what = "the LSL outlets"
+                publishers.append(LslPublisher(1.0 / self.config.period, source=f"hicdev-{self.config.rig.name}"))
+        except Exception as exc:
+            for p in publishers:
+                p.close()
+            raise ConfigError(f"cannot start {what}: {exc}") from exc
+        return publishers
 
     def _metadata(self, command: str, extra: dict | None) -> dict:
         cfg = self.config
@@ -231,7 +262,7 @@ def estop_on_signals(safety: SafetySupervisor):
 
 def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True, seed: int | None = None,
                    out=None, participant=None, command: str = "", fifo_priority: int = 0,
-                   stop_after_safety: float = 0.1, on_session=None, status=None):
+                   stop_after_safety: float = 0.1, on_session=None, status=None, live=None, lsl: bool = False):
     """An admittance session: bring up, run ``duration`` s (or until a stop), close. Returns the session.
 
     ``on_session(session)`` is called before bring-up (the CLI hooks its E-stop key there);
@@ -240,7 +271,7 @@ def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True,
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ConfigError(f"--duration: must be a finite number of seconds > 0, got {duration!r}")
     sess = Session(config, lockstep=lockstep, seed=seed, out=out, participant=participant,
-                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority)
+                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority, live=live, lsl=lsl)
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
     with estop_on_signals(sess.safety):
         try:

@@ -93,6 +93,8 @@ class SessionData:
     force_lag_s: float = 0.0         # how far /force lags /axes (protocol metadata), s
     planned: int = 0                 # trials in the session's plan (0: not recorded)
     truncated: list[str] = field(default_factory=list)  # parts whose writer did not finish
+    seed: str = ""                   # the protocol's seed (protocol metadata)
+    versions: dict[str, str] = field(default_factory=dict)  # software that recorded it (first part)
 
     def notes(self) -> list[str]:
         """What the reader of an analysis must be told: truncated parts, trials the session lacks."""
@@ -341,7 +343,8 @@ def read_session(paths: str | Path | Sequence[str | Path]) -> SessionData:
         np.array(d_true, dtype=float) if have_truth and d_true else None,
         np.array(k_true, dtype=float) if have_truth and k_true else None,
         sorted(incomplete - set(chosen)), float(md0.get("force_lag_s", 0.0)),
-        int(md0.get("trials", 0) or 0), [p.rec.path for p in parts if p.rec.truncated],
+        int(md0.get("trials", 0) or 0), [p.rec.path for p in parts if p.rec.truncated], md0.get("seed", ""),
+        dict(parts[0].rec.metadata.get("versions", {})),
     )
 
 

@@ -404,7 +404,7 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
                  seed: int | None = None, out: str | Path | None = None, resume: str | Path | None = None,
                  command: str = "", progress: Progress | None = None, fifo_priority: int = 0,
                  stop_after_safety: float = 0.1, max_trials: int | None = None,
-                 participant=None, on_session=None) -> ProtocolRun:
+                 participant=None, on_session=None, live=None, lsl: bool = False) -> ProtocolRun:
     """Run a protocol (or the rest of a session) on the rig of ``cfg``; returns when it ends.
 
     Everything that can be refused is refused before the session is built.
@@ -426,7 +426,7 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
                                                  cfg)}
     sess = Session(cfg, lockstep=lockstep, seed=seeds.emulator_seed(seed, part), out=out,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority, extra_metadata=md,
-                   participant=participant)
+                   participant=participant, live=live, lsl=lsl)
     app = None
     w0 = time.perf_counter()
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
@@ -517,7 +517,7 @@ def format_summary(run: ProtocolRun, rig_file: str, protocol_file: str) -> list[
 
 def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | None, out: str | None,
                      resume: str | None, command: str, stream: TextIO | None = None, overwrite: bool = False,
-                     record: bool = True, estop_key=None) -> ProtocolRun:
+                     record: bool = True, estop_key=None, live=None, lsl: bool = False) -> ProtocolRun:
     """``hicdev run PROTOCOL --rig FILE ...``: a banner and progress on stderr, a final summary.
 
     Exits 3 after a safety stop, 1 when the session ended short otherwise (hicdev.console).
@@ -544,7 +544,7 @@ def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | N
                 estop_key(sess.safety)
 
         run = run_protocol(proto, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume,
-                           command=command, progress=progress, on_session=on_session)
+                           command=command, progress=progress, on_session=on_session, live=live, lsl=lsl)
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from None
     except DeviceError as exc:
