@@ -96,6 +96,7 @@ class Session:
                     p.close()
                 raise
         self.closed = False
+        self._file_recorder = self.recorder  # the writer itself, also when a live tee wraps it
         frame_taps = [self.recorder.frame] if self.recorder is not None else []
         self.live = None
         if publishers:  # the recorder's calls go through the tee; the recorder still taps its frames itself
@@ -223,8 +224,8 @@ class Session:
         # The writer keeps its open file across the rename (POSIX): a kill later still leaves OUT.
         self._partial.replace(self.out)
         self._partial = None
-        if hasattr(self.recorder, "path"):
-            self.recorder.path = self.out
+        if hasattr(self._file_recorder, "path"):
+            self._file_recorder.path = self.out
 
     def _discard_recording(self) -> None:
         try:

@@ -267,7 +267,7 @@ def test_run_live_on_the_command_line_says_where_to_connect_and_refuses_a_bad_ad
     assert "live view: open Foxglove, connect to ws://127.0.0.1:" in res.output
     assert "foxglove-layout.json" in res.output and out.stat().st_size > 0
     bad = CliRunner().invoke(main, ["run", "admittance", "--rig", str(RIG), "--lockstep", "--live", "host:port"])
-    assert bad.exit_code == 2 and "give [HOST:]PORT" in bad.output
+    assert bad.exit_code == 1 and "give [HOST:]PORT" in bad.output  # usage errors exit 1 (README)
 
 
 def test_a_protocol_session_streams_its_trial_and_phase_events(tmp_path, monkeypatch):
