@@ -40,6 +40,11 @@ PROTOCOL_METADATA = "protocol"
 SUMMARY_METADATA = "protocol_summary"
 GROUND_TRUTH_METADATA = "ground_truth"
 TWIN_TOPIC = "/truth/twin"
+#: tracking task, emulated arm: its desired trajectory and Cartesian impedance every DESIRED_EVERY cycles
+DESIRED_TOPIC = "/truth/desired"
+DESIRED_EVERY = 10
+DESIRED_FIELDS = {"xd1": "m", "xd2": "m", "dxd1": "m/s", "dxd2": "m/s", "D11": "N s/m", "D22": "N s/m",
+                  "K11": "N/m", "K22": "N/m"}
 #: the twin runs this much past the end of the perturbation (covers the analysis windows, 115/400 ms,
 #: plus the Savitzky-Golay half window)
 TWIN_MARGIN = 0.3
@@ -94,6 +99,8 @@ class ProtocolApp:
                                     self._instruct, self)
         self.truth = ground_truth_of(session)
         self._twin_ch = None
+        self._desired_ch = None
+        self._desired_k = 0
         if self.truth is not None:
             self._start_truth()
         self._next = 0
@@ -126,6 +133,8 @@ class ProtocolApp:
         if not self.started:
             self._start(t, a.position, b.position)
         m.step(t, a.position, b.position, a.velocity, b.velocity)
+        if self._desired_ch is not None:
+            self._record_desired(t)
         if m.done and not self.finished:
             self._trial_ended(t)
         if not m.admittance:
@@ -217,10 +226,25 @@ class ProtocolApp:
         if rec is None:
             return
         self._twin_ch = rec.define_channel(TWIN_TOPIC, self.truth.fields, self.truth.description)
+        if self.proto.task.kind == "tracking" and hasattr(self.participant, "desired_point"):
+            self._desired_ch = rec.define_channel(
+                DESIRED_TOPIC, DESIRED_FIELDS, "the emulated arm's desired hand trajectory (ARM coordinates) and "
+                "the diagonal of its Cartesian D_x, K_x (eq. 2.31) at its current configuration (ground truth)")
         rec.add_metadata(GROUND_TRUTH_METADATA, {
             k: json.dumps(v) for k, v in {**self.truth.static_truth(), "twin_topic": TWIN_TOPIC,
                                           "coordinates": "twin rows in rig coordinates (arm = rig + "
                                                          "handle_origin); D_q, K_q in truth.twin events"}.items()})
+
+    def _record_desired(self, t: float) -> None:
+        """Tracking task: the arm's desired point and impedance, every DESIRED_EVERY cycles (validation only)."""
+        k = self._desired_k
+        self._desired_k = k + 1
+        if k % DESIRED_EVERY:
+            return
+        gt = self.participant.ground_truth()
+        xd, dxd = gt["desired"]["x"], gt["desired"]["dx"]
+        D, K = gt["D_x"], gt["K_x"]
+        self._desired_ch.write(t, (xd[0], xd[1], dxd[0], dxd[1], D[0][0], D[1][1], K[0][0], K[1][1]))
 
     def _record_twin(self, t: float, fields: dict) -> None:
         """At a perturbation onset: the unperturbed twin over the analysis window, and the true D_q, K_q."""
@@ -491,7 +515,9 @@ def run_protocol_cli(path: str, cfg: RigConfig, *, lockstep: bool, seed: int | N
             out = _default_out(proto, cfg.emulator.seed if seed is None else seed, resume)
         total = len(expand(proto, 0).trials)
         progress = Progress(proto.name, total, stream=stream)
-        progress.blocks = proto.task.blocks if proto.task.kind == "dynamic" else len(proto.task.positions)
+        kind = proto.task.kind
+        progress.blocks = (proto.task.blocks if kind == "dynamic" else 1 if kind == "tracking"
+                           else len(proto.task.positions))
         run = run_protocol(proto, cfg, lockstep=lockstep, seed=seed, out=out, resume=resume,
                            command=command, progress=progress)
     except ConfigError as exc:

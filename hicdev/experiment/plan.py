@@ -16,6 +16,9 @@ Numbering is 1-based where people read it: ``trial`` (in the session),
   block of as many perturbed trials as there are angles gets each angle once);
   each block picks its perturbed trials uniformly at random; ``wait`` is the
   random wait before the go cue (trial node).
+- tracking task: one block; trial = one repetition of the reference trajectory, all
+  unperturbed, starting at the reference's start point; ``wait`` (before the go cue) only
+  matters for the first trial (the others follow without pause).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import json
 from dataclasses import asdict, dataclass
 
 from hicdev.experiment import seeds
-from hicdev.experiment.schema import DynamicTask, ProtocolFile, StaticTask
+from hicdev.experiment.schema import DynamicTask, ProtocolFile, StaticTask, TrackingTask
 
 PLAN_FORMAT = "hicdev-plan 1"
 PERTURBED = "perturbed"
@@ -105,6 +108,8 @@ def expand(proto: ProtocolFile, seed: int) -> Plan:
     task = proto.task
     if isinstance(task, StaticTask):
         trials = _static(proto, task, seed)
+    elif isinstance(task, TrackingTask):
+        trials = [_tracking_trial(task, seed, t) for t in range(task.repetitions)]
     else:
         trials = _dynamic(proto, task, seed)
     return Plan(proto.name, task.kind, int(seed), tuple(trials))
@@ -116,6 +121,10 @@ def recompute_trial(proto: ProtocolFile, seed: int, block: int, block_trial: int
     if isinstance(task, StaticTask):
         order = _static_block_order(task, seed)
         return _static_block(proto, task, seed, order, block - 1, only=block_trial - 1)[0]
+    if isinstance(task, TrackingTask):
+        if block != 1 or not 1 <= block_trial <= task.repetitions:
+            raise ValueError(f"the tracking protocol has block 1 with trials 1..{task.repetitions}")
+        return _tracking_trial(task, seed, block_trial - 1)
     deal = _dynamic_deal(proto, task, seed)
     return _dynamic_block(task, seed, deal, block - 1, only=block_trial - 1)[0]
 
@@ -186,3 +195,10 @@ def _dynamic_block(task: DynamicTask, seed: int, deal: list[list[float]], b: int
 def _dynamic(proto: ProtocolFile, task: DynamicTask, seed: int) -> list[Trial]:
     deal = _dynamic_deal(proto, task, seed)
     return [t for b in range(task.blocks) for t in _dynamic_block(task, seed, deal, b)]
+
+
+# -- tracking ------------------------------------------------------------
+def _tracking_trial(task: TrackingTask, seed: int, t: int) -> Trial:
+    lo, hi = task.wait
+    wait = float(seeds.trial_rng(seed, 0, t).uniform(lo, hi))
+    return Trial(t + 1, 1, t + 1, UNPERTURBED, None, task.start, None, wait)

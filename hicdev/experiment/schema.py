@@ -3,10 +3,12 @@
 A protocol file has four tables (docs/protocols.md lists every field):
 
 - ``[protocol]``: name, description, the arm-coordinate origin fallback;
-- ``[task]``: ``kind = "static"`` (postures held open loop, section 4.5.2) or
-  ``kind = "dynamic"`` (point-to-point reaches under admittance control);
+- ``[task]``: ``kind = "static"`` (postures held open loop, section 4.5.2),
+  ``kind = "dynamic"`` (point-to-point reaches under admittance control) or
+  ``kind = "tracking"`` (the reference trajectory of Fig. 3.4 followed under
+  admittance control, section 3.6.2);
 - ``[perturbation]``: ``kind = "position"`` (static task) or ``"force"``
-  (dynamic task), its profile and the angle set;
+  (dynamic task), its profile and the angle set; none for the tracking task;
 - ``[moves]``: how the cart is moved automatically (minimum-jerk set-points).
 
 Positions are in ARM coordinates (the thesis's frame, shoulder at the origin):
@@ -133,6 +135,42 @@ class DynamicTask(_Strict):
         return self.blocks * self.trials_per_block
 
 
+class TrackingTask(_Strict):
+    """The reference trajectory (Fig. 3.4, hicdev.models.tasks.reference_path) followed under admittance.
+
+    One trial per repetition, without pause: the participant is told once to follow the
+    reference at their own pace; a repetition ends when the cart has come round the whole
+    path (the engine follows its progress along the path).
+    """
+
+    kind: Literal["tracking"]
+    center: Point = Field(DEFAULT_HANDLE_ORIGIN, description="m, arm coordinates of the central circle's centre")
+    radius: float = Field(0.04, gt=0, le=0.05, description="m, of the circle and the four arcs")
+    repetitions: int = Field(15, ge=1, le=100)
+    wait: tuple[float, float] = Field((1.0, 1.0), description="s at the start, admittance on, before the go cue")
+    lead_in: float = Field(1.0, ge=0, description="s the participant takes to get going (told with the go cue)")
+    repetition_timeout: float = Field(60.0, gt=0, description="s; a slower repetition ends the trial (timeout)")
+    hold_at_end: float = Field(0.5, ge=0, description="s held (admittance off) after the last repetition")
+    admittance_mass: tuple[float, float] = Field((5.0, 5.0), description="kg, M_x,adm the rig must render")
+    admittance_damping: tuple[float, float] = Field((15.0, 15.0), description="N s/m, D_x,adm the rig must render")
+    voluntary_feedback: bool = True
+
+    @field_validator("wait")
+    @classmethod
+    def _wait(cls, v):
+        return _range(v)
+
+    @model_validator(mode="after")
+    def _check(self):
+        _finite_point("center", self.center)
+        return self
+
+    @property
+    def start(self) -> Point:
+        """The start dot of Fig. 3.4: the east point of the central circle (reference_path's first sample)."""
+        return (round(self.center[0] + self.radius, 9), float(self.center[1]))
+
+
 class _PerturbationBase(_Strict):
     T_rho1: float = Field(gt=0, description="s, duration of the first sinusoid pair (eq. 4.13)")
     T_pert: float = Field(gt=0, description="s, total duration; T_rho2 = T_pert - T_rho1")
@@ -174,8 +212,8 @@ class ForcePerturbationSpec(_PerturbationBase):
 
 class ProtocolFile(_Strict):
     protocol: Header
-    task: StaticTask | DynamicTask = Field(discriminator="kind")
-    perturbation: PositionPerturbationSpec | ForcePerturbationSpec = Field(discriminator="kind")
+    task: StaticTask | DynamicTask | TrackingTask = Field(discriminator="kind")
+    perturbation: PositionPerturbationSpec | ForcePerturbationSpec | None = Field(None, discriminator="kind")
     moves: Moves = Field(default_factory=Moves)
     source: str = Field("", exclude=True)
     text: str = Field("", exclude=True)
@@ -183,6 +221,12 @@ class ProtocolFile(_Strict):
     @model_validator(mode="after")
     def _pairing(self):
         task, pert = self.task, self.perturbation
+        if task.kind == "tracking":
+            if pert is not None:
+                raise ValueError("perturbation: the tracking task has no perturbation; remove the table")
+            return self
+        if pert is None:
+            raise ValueError(f"perturbation: the {task.kind} task needs a [perturbation] table")
         if task.kind == "static" and pert.kind != "position":
             raise ValueError("perturbation.kind: the static task (open loop) needs a 'position' perturbation")
         if task.kind == "dynamic":
@@ -208,7 +252,7 @@ def _dynamic_counts(task: DynamicTask, pert: ForcePerturbationSpec) -> None:
             f"{perturbed}, but {len(pert.angles_deg)} angles x {pert.repetitions} repetitions = {planned}")
 
 
-_TAGS = {"static", "dynamic", "position", "force"}
+_TAGS = {"static", "dynamic", "tracking", "position", "force"}
 
 
 def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolFile:
@@ -232,6 +276,8 @@ def protocol_points(proto: ProtocolFile) -> list[tuple[str, Point, float]]:
     task, pert = proto.task, proto.perturbation
     if task.kind == "static":
         return [(f"task.positions[{i}]", p, pert.amplitude) for i, p in enumerate(task.positions)]
+    if task.kind == "tracking":  # the arcs reach 2 r from the centre along both axes
+        return [("task.center", task.center, 2.0 * task.radius)]
     return [("task.start", task.start, 0.0), ("task.goal", task.goal, 0.0)]
 
 
@@ -240,7 +286,14 @@ def check_against_rig(proto: ProtocolFile, rig: RigConfig) -> None:
     errors = []
     src = proto.source or "<protocol>"
     pert = proto.perturbation
-    if pert.kind == "force" and pert.amplitude > rig.limits.max_force:
+    task = proto.task
+    if task.kind == "tracking":
+        for name, want, have in (("admittance_mass", task.admittance_mass, rig.admittance.mass),
+                                 ("admittance_damping", task.admittance_damping, rig.admittance.damping)):
+            if any(abs(a - b) > 1e-9 for a, b in zip(want, have)):
+                errors.append(f"{src}: task.{name}: the protocol needs {list(want)}, the rig renders "
+                              f"admittance.{name.split('_')[1]} = {list(have)} ({rig.source or 'rig file'})")
+    if pert is not None and pert.kind == "force" and pert.amplitude > rig.limits.max_force:
         errors.append(f"{src}: perturbation.amplitude: {pert.amplitude} N exceeds the rig's limits.max_force "
                       f"{rig.limits.max_force} N ({rig.source or 'rig file'})")
     ox, oy = handle_origin(proto, rig)

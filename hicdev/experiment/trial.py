@@ -13,6 +13,11 @@ Static trial:  move_to_start -> wait (T_random) -> perturbation -> hold.
 Dynamic trial: move_to_start -> [admittance on] wait -> [go cue] movement
 (beep, onset at the x2 threshold, goal reached or timeout) -> [admittance off]
 hold -> return.
+Tracking trial (one repetition of the reference trajectory): the first, or one after a
+timeout: move_to_start -> [admittance on] wait -> [go cue, told to follow the reference]
+tracking; the others start tracking at once (no pause, admittance stays on). A repetition
+ends when the cart has come round the path (:class:`~hicdev.experiment.tracking.PathProgress`)
+or after ``repetition_timeout``; after the last one (or a timeout) [admittance off] hold.
 
 A phase of duration d ends at the first cycle with t >= t0 + d - period/2, so
 durations are exact to the cycle. Positions in events and instructions are
@@ -26,6 +31,7 @@ from typing import Callable, Protocol
 
 from hicdev.experiment.plan import Trial
 from hicdev.experiment.schema import ProtocolFile
+from hicdev.experiment.tracking import PathProgress
 
 Emit = Callable[[float, str, dict], None]
 Instruct = Callable[[dict], None]
@@ -87,6 +93,9 @@ class TrialMachine:
         self.instruct = instruct
         self.cart = cart
         self.dynamic = self.task.kind == "dynamic"
+        self.tracking = self.task.kind == "tracking"
+        self._path = PathProgress(self.to_rig(self.task.center), self.task.radius) if self.tracking else None
+        self._tracking_on = False  # the participant is following the reference, admittance on
         # per-cycle outputs
         self.admittance = False
         self.sp1 = self.sp2 = 0.0
@@ -131,6 +140,10 @@ class TrialMachine:
         self.goal_rig = self.to_rig(trial.goal) if trial.goal is not None else None
         self._event(t, "trial.start", wait=trial.wait, start=list(trial.start),
                     goal=None if trial.goal is None else list(trial.goal))
+        if self.tracking and self._tracking_on:  # the next repetition, without pause
+            self.admittance = True
+            self._track(t)
+            return
         self._begin_move(t, "move_to_start", self.start_rig, self._after_move_to_start)
 
     def step(self, t: float, x1: float, x2: float, v1: float, v2: float) -> None:
@@ -193,7 +206,7 @@ class TrialMachine:
     def _after_move_to_start(self, t: float) -> None:
         if self._move.T <= 0.0:  # no move made: (re)state the hold; the engine drops repeats
             self.instruct({"task": "hold", "target": list(self.trial.start)})
-        if self.dynamic:
+        if self.dynamic or self.tracking:
             self.cart.admittance_on(t)
             self.admittance = True
             self._event(t, "admittance.on")
@@ -202,7 +215,9 @@ class TrialMachine:
 
     def _waiting(self, t, x1, x2, v1, v2) -> None:
         if t >= self._wait_end:
-            if self.dynamic:
+            if self.tracking:
+                self._track_go(t)
+            elif self.dynamic:
                 self._go(t)
             else:
                 self._static_onset(t)
@@ -220,6 +235,8 @@ class TrialMachine:
 
     def _complete(self, t: float) -> None:
         fields = {"outcome": COMPLETED}
+        if self.tracking:
+            fields["repetition_complete"] = self.goal_reached
         if self.dynamic:
             fields["goal_reached"] = self.goal_reached
         self._event(t, "trial.end", **fields)
@@ -327,3 +344,40 @@ class TrialMachine:
 
     def _return(self, t: float) -> None:
         self._begin_move(t, "return", self.start_rig, self._complete)
+
+    # -- tracking: the reference trajectory under admittance ------------------------
+    def _track_go(self, t: float) -> None:
+        task = self.task
+        self._event(t, "cue.go")
+        self.instruct({"cue": "go"})
+        self.instruct({"task": "track_reference", "center": list(task.center), "radius": task.radius,
+                       "lead_in": task.lead_in})
+        self._tracking_on = True
+        self._track(t)
+
+    def _track(self, t: float) -> None:
+        self._path.restart()
+        self._t_rep = t
+        self._timeout_at = t + self.task.repetition_timeout - self._eps
+        self._enter(t, "tracking", self._tracking, repetition=self.trial.block_trial)
+
+    def _tracking(self, t, x1, x2, v1, v2) -> None:
+        if self._path.update(x1, x2):
+            self.goal_reached = True
+            self._event(t, "trial.repetition_end", movement_time=round(t - self._t_rep, 6))
+            if self.trial.block_trial < self.task.repetitions:
+                self._complete(t)  # the next repetition starts in this cycle
+                return
+            self._end_tracking(t)
+        elif t >= self._timeout_at:
+            self._event(t, "trial.timeout", position=self.to_arm(x1, x2),
+                        progress=round(self._path.fraction, 4))
+            self._end_tracking(t)
+
+    def _end_tracking(self, t: float) -> None:
+        self._tracking_on = False
+        self.sp1, self.sp2 = self.cart.admittance_off(t)
+        self.admittance = False
+        self._event(t, "admittance.off")
+        self.instruct({"task": "hold"})
+        self._hold(t, self.task.hold_at_end, self._complete)
