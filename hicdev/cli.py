@@ -278,7 +278,7 @@ def model_arm(as_json: bool) -> None:
 
 @main.group()
 def analyze() -> None:
-    """Analyses of recorded sessions (chapter 4)."""
+    """Analyses of recorded sessions (chapters 3 and 4)."""
 
 
 @analyze.command("impedance")
@@ -313,6 +313,15 @@ def analyze_impedance(static_rec: str, dynamic_rec: str, report_dir: str | None,
     click.echo(format_tables(rep), nl=False)
     if report_dir:
         click.echo(f"plots: {report_dir}/jerk_esd.png, {report_dir}/endpoint_ellipses.png", err=True)
+
+
+def _register_bayesian() -> None:
+    from hicdev.analysis.bayesian.command import analyze_bayesian
+
+    analyze.add_command(analyze_bayesian)
+
+
+_register_bayesian()
 
 
 if __name__ == "__main__":

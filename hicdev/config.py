@@ -95,7 +95,7 @@ class ArmConfig(_Strict):
                                      "duration (coefficient of variation; 0: every reach as instructed)")
     reach_path_sd: float = Field(0.0, ge=0, le=0.05, description="m, SD of a reach's sideways bow at "
                                  "mid-movement (0: straight)")
-    env_mass: float = Field(5.0, gt=0, description="kg, the handle the arm's internal model expects")
+    env_mass: float = Field(5.0, ge=0, description="kg, the handle the arm's internal model expects (0: none)")
     env_damping: float = Field(20.0, ge=0, description="N s/m, the handle the arm's internal model expects")
     task: dict = Field(default_factory=lambda: {"task": "hold"})
 

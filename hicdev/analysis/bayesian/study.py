@@ -1,0 +1,234 @@
+"""The analyses of thesis 3.5.3-3.5.4 (simulation study, intention inference) and 3.6.4 (experiment).
+
+All on :class:`~.sessions.TrackingSession` data, both Cartesian axes (n = 2 in eqs. 3.34-3.35),
+the equilibrium definition of the desired trajectory (eq. 3.26) throughout.
+
+Simulation (3.5.3 gamma = x, 3.5.4 gamma = t): training samples at 0.2 Hz (gamma = x) or 3 Hz
+(gamma = t), validation at 10 Hz, over all repetitions of the session; the naive GP trained
+per axis by ML-II on the training samples (:mod:`.naive`), its SE copied to the estimated-force
+prior; mu_m = 3 kg, deterministic m, d, k; x_d {1e-6, (0.2 0.2)} (x) or {1e-6, (0.3)} (t);
+sigma_v^2 = 1e-4; SMSE and MSLL over a grid of mu_d x mu_k.
+
+Intention (Figs. 3.6, 3.8): the session at 25 Hz as training set (the naive GP trained on
+``NAIVE_POOL`` of its samples spread uniformly), x_d inferred at the same samples with the low (mu_k 100, mu_d 5) and high (mu_k 800, mu_d 40) EMV sets; RMS of
+inferred minus true x_d against RMS of measured x minus true x_d.
+
+Experiment (3.6.4, gamma = [x, x'], jerk terms zero): training candidates from repetitions 6-10,
+200 validation points per repetition 11-15, all spread uniformly in time over their
+repetitions; for each validation repetition and each of ``repeats`` random orders of the
+candidates, the first h = 2..50 are the training set. Identical regions: all quadrants;
+different regions: training from quadrant 2 (x1 < c1, x2 > c2 about the reference's centre),
+validation from quadrant 4 (x1 > c1, x2 < c2). The estimated-force prior is trained once per
+scenario on (up to ``NAIVE_POOL``) candidates; with the priors fixed, the kernel matrices of
+candidates and validation points are computed once and each training set takes its rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+from . import metrics
+from .kernels import SE
+from .model import JITTER, BayesianImpedanceModel, Priors, interaction_kernel, inputs
+from .naive import NaiveGP, train_naive
+from .sessions import TrackingSession, downsample
+
+MU_M_SIM = 3.0
+NOISE = 1e-4
+SIM = {  # gamma: (training rate Hz, x_d hyperparameters)
+    "x": (0.2, SE(1e-6, (0.2, 0.2))),
+    "t": (3.0, SE(1e-6, (0.3,))),
+}
+VALIDATION_HZ = 10.0
+INTENTION_HZ = 25.0
+EMV_SETS = {"low": (5.0, 100.0), "high": (40.0, 800.0)}  # (mu_d, mu_k)
+GRID_D = tuple(np.linspace(5.0, 50.0, 10).round(6).tolist())
+GRID_K = tuple(np.linspace(100.0, 1000.0, 10).round(6).tolist())
+# section 3.6.2
+EXP_MU = (2.0, 20.0, 100.0)  # mu_m, mu_d, mu_k
+EXP_XD = SE(1e-4, (0.4, 0.4, 0.2, 0.2))
+EXP_D = SE(5.0**2, (0.2, 0.2, 0.1, 0.1))
+EXP_K = SE(50.0**2, (0.2, 0.2, 0.1, 0.1))
+EXP_TRAIN_REPS = (6, 7, 8, 9, 10)
+EXP_VALID_REPS = (11, 12, 13, 14, 15)
+EXP_VALIDATION_POINTS = 200
+EXP_H = tuple(range(2, 51))
+NAIVE_POOL = 150
+
+
+def _inputs(s: TrackingSession, idx: np.ndarray, axis: int, gamma: str):
+    return inputs(s.t[idx], s.x[idx], s.dx[idx], s.ddx[idx], axis, gamma)
+
+
+def _naive(s: TrackingSession, idx: np.ndarray, gamma: str, seed: int) -> list[NaiveGP]:
+    return [train_naive(_inputs(s, idx, axis, gamma).xibar, s.u[idx, axis], seed) for axis in (0, 1)]
+
+
+# ----------------------------------------------------------------------------- simulation
+
+
+def simulation_grid(s: TrackingSession, gamma: str, grid_d=GRID_D, grid_k=GRID_K, seed: int = 0) -> dict:
+    """SMSE and MSLL of the Bayesian model over the EMV grid, and of the naive GP (Figs. 3.5, 3.7)."""
+    rate, xd = SIM[gamma]
+    all_idx = s.select(s.repetitions)
+    tr = downsample(s.t, all_idx, rate)
+    va = downsample(s.t, all_idx, VALIDATION_HZ)
+    naive = _naive(s, tr, gamma, seed)
+    u_tr, u_va = s.u[tr], s.u[va]
+    nm, nv = zip(*(n.predict(_inputs(s, va, axis, gamma).xibar) for axis, n in enumerate(naive)))
+    nm, nv = np.stack(nm, 1), np.stack(nv, 1)
+    tri = [_inputs(s, tr, axis, gamma) for axis in (0, 1)]
+    vai = [_inputs(s, va, axis, gamma) for axis in (0, 1)]
+    smse = np.zeros((len(grid_d), len(grid_k)))
+    msll = np.zeros_like(smse)
+    for i, mu_d in enumerate(grid_d):
+        for j, mu_k in enumerate(grid_k):
+            mean, var = [], []
+            for axis in (0, 1):
+                pri = Priors(MU_M_SIM, mu_d, mu_k, xd, NOISE, u_eps=naive[axis].se)
+                model = BayesianImpedanceModel(pri).fit(tri[axis], u_tr[:, axis])
+                m, v = model.predict_force(vai[axis])
+                mean.append(m)
+                var.append(v)
+            mean, var = np.stack(mean, 1), np.stack(var, 1)
+            smse[i, j] = metrics.smse(u_va, mean)
+            msll[i, j] = metrics.msll(u_va, mean, var, u_tr)
+    out = {"mu_d": list(grid_d), "mu_k": list(grid_k), "smse": smse.tolist(), "msll": msll.tolist(),
+           "naive_smse": metrics.smse(u_va, nm), "naive_msll": metrics.msll(u_va, nm, nv, u_tr),
+           "training_points": int(tr.size), "validation_points": int(va.size),
+           "naive_hyperparameters": [{"variance": n.se.variance, "lengthscales": list(n.se.lengthscales),
+                                      "noise": n.noise} for n in naive]}
+    if s.true_d is not None:
+        out["true_d"] = float(np.mean(s.true_d[all_idx, 0]))
+        out["true_k"] = float(np.mean(s.true_k[all_idx, 0]))
+    return out
+
+
+def near_truth(grid: dict, tol: float = 0.3) -> dict:
+    """The grid cells whose EMVs lie within ``tol`` of the true x1 damping and stiffness, and how they fare."""
+    d, k = np.array(grid["mu_d"]), np.array(grid["mu_k"])
+    sel_d = np.abs(d - grid["true_d"]) <= tol * grid["true_d"]
+    sel_k = np.abs(k - grid["true_k"]) <= tol * grid["true_k"]
+    cells = np.ix_(sel_d, sel_k)
+    sm, ml = np.array(grid["smse"])[cells], np.array(grid["msll"])[cells]
+    return {"cells": int(sm.size),
+            "smse_max": float(sm.max()) if sm.size else None, "msll_max": float(ml.max()) if ml.size else None,
+            "smse_below_naive": bool(sm.size and np.all(sm < grid["naive_smse"])),
+            "msll_below_naive": bool(ml.size and np.all(ml < grid["naive_msll"]))}
+
+
+# ----------------------------------------------------------------------------- intention
+
+
+def intention(s: TrackingSession, gamma: str, seed: int = 0) -> dict:
+    """Inferred desired trajectory (eq. 3.33) with its SD for the low and high EMV sets (Figs. 3.6, 3.8)."""
+    idx = downsample(s.t, s.select(s.repetitions), INTENTION_HZ)
+    xd = SIM[gamma][1]
+    naive = _naive(s, _uniform(idx, NAIVE_POOL), gamma, seed)
+    out = {"samples": int(idx.size), "t": s.t[idx].tolist(), "x": s.x[idx].tolist()}
+    if s.xd is not None:
+        out["true_xd"] = s.xd[idx].tolist()
+        out["rms_x_error_m"] = _rms(s.x[idx] - s.xd[idx])
+    for name, (mu_d, mu_k) in EMV_SETS.items():
+        mean, sd = [], []
+        for axis in (0, 1):
+            inp = _inputs(s, idx, axis, gamma)
+            pri = Priors(MU_M_SIM, mu_d, mu_k, xd, NOISE, u_eps=naive[axis].se)
+            m, v = BayesianImpedanceModel(pri).fit(inp, s.u[idx, axis]).infer_desired(inp)
+            mean.append(m)
+            sd.append(np.sqrt(v))
+        mean, sd = np.stack(mean, 1), np.stack(sd, 1)
+        res = {"mu_d": mu_d, "mu_k": mu_k, "xd": mean.tolist(), "sd": sd.tolist(),
+               "mean_sd_m": float(np.mean(sd))}
+        if s.xd is not None:
+            res["rms_xd_error_m"] = _rms(mean - s.xd[idx])
+        out[name] = res
+    return out
+
+
+def _rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+
+
+# ----------------------------------------------------------------------------- experiment
+
+
+def quadrant(x: np.ndarray, center) -> np.ndarray:
+    """1-4 counter-clockwise from x1 > c1, x2 > c2 (quadrant 2: x1 < c1, x2 > c2)."""
+    right, up = x[:, 0] >= center[0], x[:, 1] >= center[1]
+    return np.where(up, np.where(right, 1, 2), np.where(right, 4, 3))
+
+
+def _uniform(idx: np.ndarray, n: int) -> np.ndarray:
+    """``n`` of ``idx`` spread uniformly over it (all if fewer)."""
+    if idx.size <= n:
+        return idx
+    return idx[np.unique(np.round(np.linspace(0, idx.size - 1, n)).astype(int))]
+
+
+@dataclass
+class _Fixed:
+    """One scenario's priors and kernel matrices of all candidates and validation points, per axis."""
+
+    K: list[np.ndarray]      # candidates x candidates (noise included)
+    Ks: list[np.ndarray]     # candidates x validation
+    kss: list[np.ndarray]    # validation diagonal (noise included)
+
+
+def _fixed(s: TrackingSession, cand: np.ndarray, valid: np.ndarray, naive: list[NaiveGP]) -> _Fixed:
+    K, Ks, kss = [], [], []
+    for axis in (0, 1):
+        pri = Priors(*EXP_MU, EXP_XD, NOISE, d=EXP_D, k=EXP_K, u_eps=naive[axis].se)
+        ci, vi = _inputs(s, cand, axis, "xv"), _inputs(s, valid, axis, "xv")
+        k = interaction_kernel(pri, ci, ci)
+        k[np.diag_indices_from(k)] += NOISE
+        K.append(k)
+        Ks.append(interaction_kernel(pri, ci, vi))
+        kss.append(interaction_kernel(pri, vi, vi, diag=True) + NOISE)
+    return _Fixed(K, Ks, kss)
+
+
+def _smse_curve(fx: _Fixed, u_c: np.ndarray, u_v: np.ndarray, order: np.ndarray, hs) -> list[float]:
+    out = []
+    for h in hs:
+        sel = order[:h]
+        pred = []
+        for axis in (0, 1):
+            K = fx.K[axis][np.ix_(sel, sel)]
+            K[np.diag_indices_from(K)] += JITTER * float(np.mean(np.diag(K)))
+            alpha = cho_solve(cho_factor(K, lower=True), u_c[sel, axis])
+            pred.append(fx.Ks[axis][sel].T @ alpha)  # equilibrium definition: zero prior mean
+        out.append(metrics.smse(u_v, np.stack(pred, 1)))
+    return out
+
+
+def experiment(s: TrackingSession, repeats: int = 100, hs=EXP_H, seed: int = 0) -> dict:
+    """Mean and SD of the SMSE over h for identical and different workspace regions (Fig. 3.11)."""
+    missing = [r for r in (*EXP_TRAIN_REPS, *EXP_VALID_REPS) if r not in s.repetitions]
+    if missing:
+        raise ValueError(f"{s.path}: the experiment analysis needs repetitions 6-15; missing {missing}")
+    quad = quadrant(s.x, s.center)
+    train_all = downsample(s.t, s.select(EXP_TRAIN_REPS), VALIDATION_HZ)
+    rng = np.random.default_rng(seed)
+    out = {"h": list(hs), "repeats": repeats}
+    for scenario, (q_train, q_valid) in {"identical": (None, None), "different": (2, 4)}.items():
+        cand = train_all if q_train is None else train_all[quad[train_all] == q_train]
+        if cand.size < max(hs):
+            raise ValueError(f"{s.path}: {scenario} regions: only {cand.size} training candidates "
+                             f"(need {max(hs)})")
+        naive = _naive(s, _uniform(cand, NAIVE_POOL), "xv", seed)
+        curves = []
+        for rep in EXP_VALID_REPS:
+            rep_idx = s.select([rep])
+            if q_valid is not None:
+                rep_idx = rep_idx[quad[rep_idx] == q_valid]
+            valid = _uniform(rep_idx, EXP_VALIDATION_POINTS)
+            fx = _fixed(s, cand, valid, naive)
+            for _ in range(repeats):
+                curves.append(_smse_curve(fx, s.u[cand], s.u[valid], rng.permutation(cand.size), hs))
+        c = np.array(curves)
+        out[scenario] = {"mean": c.mean(0).tolist(), "sd": c.std(0).tolist(), "candidates": int(cand.size)}
+    return out
