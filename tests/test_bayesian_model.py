@@ -141,3 +141,32 @@ def test_se_matrix_matches_its_definition():
     K = kernels.se_matrix(a, b, KERN)
     expect = 0.7 * np.exp(-0.5 * np.array([0.05**2 / 0.05**2, 0.1**2 / 0.06**2 + 1.0]))
     np.testing.assert_allclose(K[:, 0], expect, rtol=1e-12)
+
+
+def test_matrix_contractions_and_weighted_sum_agree_with_the_broadcast_derivatives():
+    t, tp = np.linspace(0, 2, 7), np.linspace(0.3, 2.5, 5)
+    ga, va, wa = curve(t)
+    gb, vb, wb = curve(tp, 0.4)
+    T = time_derivatives(ga[:, None], va[:, None], wa[:, None], gb[None], vb[None], wb[None], KERN)
+    M = kernels.time_derivatives_matrix(ga, va, wa, gb, vb, wb, KERN)
+    for name in ("k", "D", "Dp", "DD", "DpDp", "DDp", "DDDp", "DDpDp", "DDDpDp"):
+        np.testing.assert_allclose(getattr(M, name), getattr(T, name), rtol=1e-9, atol=1e-12)
+    c4, c3, c2, c11, c1, c0 = 1.3, -0.7, 2.1, 0.4, 5.0, 11.0
+    expect = (c4 * T.DDDpDp + c3 * (T.DDDp + T.DDpDp) + c2 * (T.DD + T.DpDp) + c11 * T.DDp
+              + c1 * (T.D + T.Dp) + c0 * T.k)
+    got = kernels.weighted_sum(kernels.contractions_matrix(ga, va, wa, gb, vb, wb, KERN), c4, c3, c2, c11, c1, c0)
+    np.testing.assert_allclose(got, expect, rtol=1e-9, atol=1e-12 * np.abs(expect).max())
+
+
+def test_force_xd_covariance_is_eq_3_31():
+    from hicdev.analysis.bayesian.model import force_xd_covariance
+
+    t, *_, x, dx, ddx = synthetic(30)
+    pri = Priors(2.0, 20.0, 300.0, SE(1e-4, (0.05, 0.05)), noise=1e-4)
+    a = inputs(t, x, dx, ddx, 0, "x")
+    star = a.subset(slice(0, None, 4))
+    zero = np.zeros_like(star.gamma)
+    T = time_derivatives(a.gamma[:, None], a.dgamma[:, None], a.ddgamma[:, None], star.gamma[None], zero[None],
+                         zero[None], pri.xd)
+    np.testing.assert_allclose(force_xd_covariance(pri, a, star), 2.0 * T.DD + 20.0 * T.D + 300.0 * T.k,
+                               rtol=1e-9, atol=1e-15)

@@ -61,8 +61,11 @@ def se(a: np.ndarray, b: np.ndarray, kern: SE) -> np.ndarray:
 
 
 def se_matrix(a: np.ndarray, b: np.ndarray, kern: SE) -> np.ndarray:
-    """The (len(a), len(b)) kernel matrix."""
-    return se(np.asarray(a, float)[:, None, :], np.asarray(b, float)[None, :, :], kern)
+    """The (len(a), len(b)) kernel matrix, through matrix products (no (nA, nB, n) temporaries)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    P = kern.precision
+    r2 = np.sum(a * a * P, 1)[:, None] + np.sum(b * b * P, 1)[None, :] - 2.0 * (a * P) @ b.T
+    return kern.variance * np.exp(-0.5 * np.maximum(r2, 0.0))
 
 
 @dataclass
@@ -86,6 +89,16 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def time_derivatives(ga, va, wa, gb, vb, wb, kern: SE) -> TimeDerivatives:
     """All derivatives of kappa(gamma_a(t), gamma_b(t')) that eq. 3.21 needs (broadcast shapes)."""
+    return assemble(*contractions(ga, va, wa, gb, vb, wb, kern))
+
+
+def time_derivatives_matrix(ga, va, wa, gb, vb, wb, kern: SE) -> TimeDerivatives:
+    """As :func:`time_derivatives` for the (nA, nB) matrices of two sample sets (nA, n), (nB, n)."""
+    return assemble(*contractions_matrix(ga, va, wa, gb, vb, wb, kern))
+
+
+def contractions(ga, va, wa, gb, vb, wb, kern: SE) -> tuple:
+    """kappa and the contractions its derivatives are polynomials in (broadcast shapes)."""
     P = kern.precision
     r = ga - gb
     g = kern.variance * np.exp(-0.5 * _dot(r * r, P))
@@ -94,6 +107,29 @@ def time_derivatives(ga, va, wa, gb, vb, wb, kern: SE) -> TimeDerivatives:
     uv, uw, uvp, uwp = _dot(u, va), _dot(u, wa), _dot(u, vb), _dot(u, wb)
     vv, vpvp = _dot(va * P, va), _dot(vb * P, vb)
     vvp, vwp, wvp, wwp = _dot(va * P, vb), _dot(va * P, wb), _dot(wa * P, vb), _dot(wa * P, wb)
+    return g, uv, uw, uvp, uwp, vv, vpvp, vvp, vwp, wvp, wwp
+
+
+def contractions_matrix(ga, va, wa, gb, vb, wb, kern: SE) -> tuple:
+    """:func:`contractions` for the (nA, nB) matrices of two sample sets (nA, n), (nB, n), through
+    matrix products: r^T P r = a P a + b P b - 2 a P b, u . v = a P v - b P v with the sample's
+    own vector, a^T P b' as products of the two sets (no (nA, nB, n) temporaries)."""
+    P = kern.precision
+    gaP, gbP = ga * P, gb * P
+    vaP, waP = va * P, wa * P
+    r2 = np.sum(gaP * ga, 1)[:, None] + np.sum(gbP * gb, 1)[None, :] - 2.0 * gaP @ gb.T
+    g = kern.variance * np.exp(-0.5 * np.maximum(r2, 0.0))
+    uv = np.sum(gaP * va, 1)[:, None] - vaP @ gb.T
+    uw = np.sum(gaP * wa, 1)[:, None] - waP @ gb.T
+    uvp = gaP @ vb.T - np.sum(gbP * vb, 1)[None, :]
+    uwp = gaP @ wb.T - np.sum(gbP * wb, 1)[None, :]
+    vv, vpvp = np.sum(vaP * va, 1)[:, None], np.sum(vb * P * vb, 1)[None, :]
+    vvp, vwp, wvp, wwp = vaP @ vb.T, vaP @ wb.T, waP @ vb.T, waP @ wb.T
+    return g, uv, uw, uvp, uwp, vv, vpvp, vvp, vwp, wvp, wwp
+
+
+def assemble(g, uv, uw, uvp, uwp, vv, vpvp, vvp, vwp, wvp, wwp) -> TimeDerivatives:
+    """The nine derivative kernels from the contractions (module docstring)."""
     # g1[a] = -(ua) g; g2[a,b] = (ua ub - aPb) g; g3, g4 as in the module docstring
     D = -uv * g
     Dp = uvp * g
@@ -113,3 +149,24 @@ def time_derivatives(ga, va, wa, gb, vb, wb, kern: SE) -> TimeDerivatives:
     g2_wwp = uw * uwp - wwp
     DDDpDp = (g4 + g3_wvpvp - g3_vvwp - g2_wwp) * g
     return TimeDerivatives(g, D, Dp, DD, DpDp, DDp, DDDp, DDpDp, DDDpDp)
+
+
+def weighted_sum(c, c4, c3, c2, c11, c1, c0) -> np.ndarray:
+    """c4 D^2D'^2 + c3 (D^2D' + DD'^2) + c2 (D^2 + D'^2) + c11 DD' + c1 (D + D') + c0 kappa.
+
+    The combination eq. 3.21 needs (its terms come in these symmetric pairs), from the
+    contractions ``c`` with one multiplication by kappa: the same polynomials as
+    :func:`assemble`, summed first (tests check both agree).
+    """
+    g, a, uw, b, uwp, vv, vpvp, vvp, vwp, wvp, wwp = c
+    a2, b2, ab = a * a, b * b, a * b
+    poly = c0 + c1 * (b - a) + c11 * (vvp - ab) + c2 * (a2 - vv - uw + b2 - vpvp + uwp)
+    g3_vvvp = -a2 * b + vv * b + 2.0 * vvp * a
+    g3_vvpvp = -a * b2 + 2.0 * vvp * b + vpvp * a
+    poly = poly + c3 * (g3_vvpvp - (a * uwp - vwp) - g3_vvvp - (uw * b - wvp))
+    if np.any(c4 != 0):
+        g4 = a2 * b2 - vv * b2 - 4.0 * vvp * ab - vpvp * a2 + vv * vpvp + 2.0 * vvp * vvp
+        g3_wvpvp = -uw * b2 + 2.0 * wvp * b + vpvp * uw
+        g3_vvwp = -a2 * uwp + vv * uwp + 2.0 * vwp * a
+        poly = poly + c4 * (g4 + g3_wvpvp - g3_vvwp - (uw * uwp - wwp))
+    return poly * g

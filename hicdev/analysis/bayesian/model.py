@@ -24,9 +24,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
-from .kernels import SE, se, time_derivatives
+from .kernels import SE, contractions, contractions_matrix, se, se_matrix, weighted_sum
 
 #: relative jitter added to the diagonal of K_uint before the Cholesky factorisation
 JITTER = 1e-10
@@ -149,38 +149,48 @@ def _pair(a: Inputs, b: Inputs, diag: bool):
     return (lambda x: x[:, None]), (lambda x: x[None, :])
 
 
+def _se(a: np.ndarray, b: np.ndarray, kern: SE, diag: bool) -> np.ndarray:
+    return se(a, b, kern) if diag else se_matrix(a, b, kern)
+
+
 def impedance_kernel(p: Priors, a: Inputs, b: Inputs, diag: bool = False) -> np.ndarray:
     """kappa_uimp (eq. 3.21 with the PD kernel eq. 3.18), matrix or (``diag``) paired values."""
     A, B = _pair(a, b, diag)
     p.xd.check_inputs(a.gamma, "gamma")
-    T = time_derivatives(A(a.gamma), A(a.dgamma), A(a.ddgamma), B(b.gamma), B(b.dgamma), B(b.ddgamma), p.xd)
+    contract = contractions if diag else contractions_matrix
+    c = contract(a.gamma, a.dgamma, a.ddgamma, b.gamma, b.dgamma, b.ddgamma, p.xd)
     ea, dea, ddea = (A(v) for v in a.error_means())
     eb, deb, ddeb = (B(v) for v in b.error_means())
     md, mk, mm = p.mu_d, p.mu_k, p.mu_m
-    kd = se(A(a.xi), B(b.xi), p.d) if p.d is not None else 0.0
-    kk = se(A(a.xi), B(b.xi), p.k) if p.k is not None else 0.0
-    pd = ((md * md + kd) * T.DDp + dea * deb * kd + md * mk * (T.D + T.Dp)
-          + (mk * mk + kk) * T.k + ea * eb * kk)  # eq. 3.18
-    return ((mm * mm + p.sigma_m2) * T.DDDpDp + ddea * ddeb * p.sigma_m2
-            + mm * md * (T.DDDp + T.DDpDp) + mm * mk * (T.DD + T.DpDp) + pd)  # eq. 3.21
+    kd = _se(a.xi, b.xi, p.d, diag) if p.d is not None else 0.0
+    kk = _se(a.xi, b.xi, p.k, diag) if p.k is not None else 0.0
+    # eq. 3.21 with eq. 3.18: the x_d-kernel terms, then the terms of the impedance's own variances
+    k = weighted_sum(c, mm * mm + p.sigma_m2, mm * md, mm * mk, md * md + kd, md * mk, mk * mk + kk)
+    if p.sigma_m2:
+        k = k + ddea * ddeb * p.sigma_m2
+    if p.d is not None:
+        k = k + dea * deb * kd
+    if p.k is not None:
+        k = k + ea * eb * kk
+    return k
 
 
 def interaction_kernel(p: Priors, a: Inputs, b: Inputs, diag: bool = False) -> np.ndarray:
     """kappa_uint = kappa_uimp + kappa_ueps (eq. 3.25); sigma_v^2 is added where a sample meets itself."""
     k = impedance_kernel(p, a, b, diag)
     if p.u_eps is not None:
-        A, B = _pair(a, b, diag)
         p.u_eps.check_inputs(a.xibar, "xibar")
-        k = k + se(A(a.xibar), B(b.xibar), p.u_eps)
+        k = k + _se(a.xibar, b.xibar, p.u_eps, diag)
     return k
 
 
 def force_xd_covariance(p: Priors, a: Inputs, star: Inputs) -> np.ndarray:
     """Cov[u_int(xibar_j), x_d(gamma_*)] (h, n_*), eq. 3.31: mu_m D^2 kappa + mu_d D kappa + mu_k kappa."""
-    zero = np.zeros_like(star.gamma)[None, :]
-    T = time_derivatives(a.gamma[:, None], a.dgamma[:, None], a.ddgamma[:, None], star.gamma[None, :], zero, zero,
-                         p.xd)
-    return p.mu_m * T.DD + p.mu_d * T.D + p.mu_k * T.k
+    zero = np.zeros_like(star.gamma)
+    g, uv, uw, *_ = contractions_matrix(a.gamma, a.dgamma, a.ddgamma, star.gamma, zero, zero, p.xd)
+    vv = np.sum(a.dgamma * p.xd.precision * a.dgamma, 1)[:, None]
+    # D kappa = -(u.v) kappa, D^2 kappa = ((u.v)^2 - v P v - u.w) kappa (kernels module docstring)
+    return (p.mu_m * (uv * uv - vv - uw) - p.mu_d * uv + p.mu_k) * g
 
 
 # ----------------------------------------------------------------------------- the model
@@ -218,12 +228,17 @@ class BayesianImpedanceModel:
         Ks = interaction_kernel(self.p, self.train, test)
         mean = mean_force(self.p, test) + Ks.T @ self._alpha
         kss = interaction_kernel(self.p, test, test, diag=True) + self.p.noise
-        var = kss - np.sum(Ks * cho_solve(self._chol, Ks), axis=0)
+        var = kss - self._quad(Ks)
         return mean, np.maximum(var, 0.0)
 
     def infer_desired(self, test: Inputs) -> tuple[np.ndarray, np.ndarray]:
         """E[x_d,*] (eq. 3.33) and its variance (eq. 3.32) at the test inputs gamma_*."""
         C = force_xd_covariance(self.p, self.train, test)
         mean = test.emv[0] + C.T @ self._alpha
-        var = self.p.xd.variance - np.sum(C * cho_solve(self._chol, C), axis=0)
+        var = self.p.xd.variance - self._quad(C)
         return mean, np.maximum(var, 0.0)
+
+    def _quad(self, C: np.ndarray) -> np.ndarray:
+        """diag(C^T K^-1 C) = column sums of (L^-1 C)^2: one triangular solve."""
+        V = solve_triangular(self._chol[0], C, lower=True, check_finite=False)
+        return np.sum(V * V, axis=0)
