@@ -38,7 +38,9 @@ class Priors:
     """Prior parameters of one axis: EMVs, variances and SE hyperparameters (section 3.4.1).
 
     ``d`` and ``k`` None: deterministic damping and stiffness (sigma_d^2 = sigma_k^2 = 0, as in
-    3.5.3-3.5.4). ``u_eps`` None: the estimated-force prior off. ``noise``: sigma_v^2 (N^2).
+    3.5.3-3.5.4). ``u_eps`` None: the estimated-force prior off; ``u_eps_white``: the white part
+    of its kernel (the naive GP's trained noise level, copied with its SE in Algorithm 3.1 step
+    3). ``noise``: sigma_v^2 (N^2).
     """
 
     mu_m: float
@@ -50,9 +52,10 @@ class Priors:
     d: SE | None = None
     k: SE | None = None
     u_eps: SE | None = None
+    u_eps_white: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.noise < 0 or self.sigma_m2 < 0:
+        if self.noise < 0 or self.sigma_m2 < 0 or self.u_eps_white < 0:
             raise ValueError("the noise and inertia variances must be >= 0")
 
 
@@ -196,6 +199,11 @@ def force_xd_covariance(p: Priors, a: Inputs, star: Inputs) -> np.ndarray:
 # ----------------------------------------------------------------------------- the model
 
 
+def white(p: Priors) -> float:
+    """What a sample adds where it meets itself: sigma_v^2 and the white part of u_eps's kernel."""
+    return p.noise + (p.u_eps_white if p.u_eps is not None else 0.0)
+
+
 class BayesianImpedanceModel:
     """Algorithm 3.1 steps 6-7 for one axis, given the priors (steps 1-5: :mod:`.naive`, the caller).
 
@@ -211,7 +219,7 @@ class BayesianImpedanceModel:
         if len(u) != len(train):
             raise ValueError(f"{len(u)} forces for {len(train)} training inputs")
         K = interaction_kernel(self.p, train, train)
-        K[np.diag_indices_from(K)] += self.p.noise
+        K[np.diag_indices_from(K)] += white(self.p)
         scale = float(np.mean(np.diag(K)))
         K[np.diag_indices_from(K)] += JITTER * (scale if scale > 0 else 1.0)
         try:
@@ -224,10 +232,10 @@ class BayesianImpedanceModel:
         return self
 
     def predict_force(self, test: Inputs) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance of the observed interaction force u_int at ``test`` (sigma_v^2 included)."""
+        """Mean and variance of the observed interaction force u_int at ``test`` (its white parts included)."""
         Ks = interaction_kernel(self.p, self.train, test)
         mean = mean_force(self.p, test) + Ks.T @ self._alpha
-        kss = interaction_kernel(self.p, test, test, diag=True) + self.p.noise
+        kss = interaction_kernel(self.p, test, test, diag=True) + white(self.p)
         var = kss - self._quad(Ks)
         return mean, np.maximum(var, 0.0)
 

@@ -7,8 +7,10 @@ explanation with tiny length scales competes with the smooth one), so the fit st
 length scales of 2 %, 10 % and 50 % of each input's spread, with seeded restarts each, and
 keeps the highest log marginal likelihood. Its RBF is
 exp(-r^2 / (2 l^2)), the convention of :mod:`.kernels`, so the trained {variance, length
-scales} are copied unchanged to the estimated-force prior (eq. 3.10, step 3). The trained
-white noise stays with the naive model; the Bayesian model has its own sigma_v^2.
+scales} are copied unchanged to the estimated-force prior (eq. 3.10, step 3), and so is the
+trained white-noise level (a hyperparameter of the naive prior too): without it the Bayesian
+model, whose own noise is only sigma_v^2 = 1e-4 N^2, interpolates what the naive GP had
+found to be noise.
 """
 
 from __future__ import annotations

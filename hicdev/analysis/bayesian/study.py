@@ -6,7 +6,7 @@ the equilibrium definition of the desired trajectory (eq. 3.26) throughout.
 Simulation (3.5.3 gamma = x, 3.5.4 gamma = t): training samples at 0.2 Hz (gamma = x) or 3 Hz
 (gamma = t), validation at 10 Hz, over all repetitions of the session; the naive GP trained
 per axis by ML-II on the training samples (:mod:`.naive`), its SE copied to the estimated-force
-prior; mu_m = 3 kg, deterministic m, d, k; x_d {1e-6, (0.2 0.2)} (x) or {1e-6, (0.3)} (t);
+prior (SE and white noise level, Algorithm 3.1 step 3); mu_m = 3 kg, deterministic m, d, k; x_d {1e-6, (0.2 0.2)} (x) or {1e-6, (0.3)} (t);
 sigma_v^2 = 1e-4; SMSE and MSLL over a grid of mu_d x mu_k.
 
 Intention (Figs. 3.6, 3.8): the session at 25 Hz as training set (the naive GP trained on
@@ -20,7 +20,8 @@ candidates, the first h = 2..50 are the training set. Identical regions: all qua
 different regions: training from quadrant 2 (x1 < c1, x2 > c2 about the reference's centre),
 validation from quadrant 4 (x1 > c1, x2 < c2). The estimated-force prior is trained once per
 scenario on (up to ``NAIVE_POOL``) candidates; with the priors fixed, the kernel matrices of
-candidates and validation points are computed once and each training set takes its rows.
+candidates and validation points are computed once and each training set takes its rows; the
+random orders of one validation repetition are solved as one batch.
 """
 
 from __future__ import annotations
@@ -28,11 +29,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 from . import metrics
 from .kernels import SE
-from .model import JITTER, BayesianImpedanceModel, Priors, interaction_kernel, inputs
+from .model import JITTER, BayesianImpedanceModel, Priors, interaction_kernel, inputs, white
 from .naive import NaiveGP, train_naive
 from .sessions import TrackingSession, downsample
 
@@ -56,7 +56,7 @@ EXP_TRAIN_REPS = (6, 7, 8, 9, 10)
 EXP_VALID_REPS = (11, 12, 13, 14, 15)
 EXP_VALIDATION_POINTS = 200
 EXP_H = tuple(range(2, 51))
-NAIVE_POOL = 150
+NAIVE_POOL = 100
 
 
 def _inputs(s: TrackingSession, idx: np.ndarray, axis: int, gamma: str):
@@ -88,7 +88,7 @@ def simulation_grid(s: TrackingSession, gamma: str, grid_d=GRID_D, grid_k=GRID_K
         for j, mu_k in enumerate(grid_k):
             mean, var = [], []
             for axis in (0, 1):
-                pri = Priors(MU_M_SIM, mu_d, mu_k, xd, NOISE, u_eps=naive[axis].se)
+                pri = Priors(MU_M_SIM, mu_d, mu_k, xd, NOISE, u_eps=naive[axis].se, u_eps_white=naive[axis].noise)
                 model = BayesianImpedanceModel(pri).fit(tri[axis], u_tr[:, axis])
                 m, v = model.predict_force(vai[axis])
                 mean.append(m)
@@ -136,7 +136,7 @@ def intention(s: TrackingSession, gamma: str, seed: int = 0) -> dict:
         mean, sd = [], []
         for axis in (0, 1):
             inp = _inputs(s, idx, axis, gamma)
-            pri = Priors(MU_M_SIM, mu_d, mu_k, xd, NOISE, u_eps=naive[axis].se)
+            pri = Priors(MU_M_SIM, mu_d, mu_k, xd, NOISE, u_eps=naive[axis].se, u_eps_white=naive[axis].noise)
             m, v = BayesianImpedanceModel(pri).fit(inp, s.u[idx, axis]).infer_desired(inp)
             mean.append(m)
             sd.append(np.sqrt(v))
@@ -181,27 +181,35 @@ class _Fixed:
 def _fixed(s: TrackingSession, cand: np.ndarray, valid: np.ndarray, naive: list[NaiveGP]) -> _Fixed:
     K, Ks, kss = [], [], []
     for axis in (0, 1):
-        pri = Priors(*EXP_MU, EXP_XD, NOISE, d=EXP_D, k=EXP_K, u_eps=naive[axis].se)
+        pri = Priors(*EXP_MU, EXP_XD, NOISE, d=EXP_D, k=EXP_K, u_eps=naive[axis].se,
+                     u_eps_white=naive[axis].noise)
         ci, vi = _inputs(s, cand, axis, "xv"), _inputs(s, valid, axis, "xv")
         k = interaction_kernel(pri, ci, ci)
-        k[np.diag_indices_from(k)] += NOISE
+        k[np.diag_indices_from(k)] += white(pri)
         K.append(k)
         Ks.append(interaction_kernel(pri, ci, vi))
-        kss.append(interaction_kernel(pri, vi, vi, diag=True) + NOISE)
+        kss.append(interaction_kernel(pri, vi, vi, diag=True) + white(pri))
     return _Fixed(K, Ks, kss)
 
 
-def _smse_curve(fx: _Fixed, u_c: np.ndarray, u_v: np.ndarray, order: np.ndarray, hs) -> list[float]:
-    out = []
-    for h in hs:
-        sel = order[:h]
-        pred = []
+def _smse_curves(fx: _Fixed, u_c: np.ndarray, u_v: np.ndarray, orders: np.ndarray, hs) -> np.ndarray:
+    """SMSE (repeats, len(hs)): for every random order at once, the first h candidates as training set.
+
+    The systems of all orders are solved as one batch (numpy's batched LAPACK solve of the
+    symmetric positive definite K_uint + sigma_v^2 I, jitter as in the model): no inverse.
+    """
+    out = np.empty((len(orders), len(hs)))
+    var_v = np.var(u_v, axis=0)
+    for j, h in enumerate(hs):
+        sel = orders[:, :h]  # (repeats, h)
+        err = np.zeros(len(orders))
         for axis in (0, 1):
-            K = fx.K[axis][np.ix_(sel, sel)]
-            K[np.diag_indices_from(K)] += JITTER * float(np.mean(np.diag(K)))
-            alpha = cho_solve(cho_factor(K, lower=True), u_c[sel, axis])
-            pred.append(fx.Ks[axis][sel].T @ alpha)  # equilibrium definition: zero prior mean
-        out.append(metrics.smse(u_v, np.stack(pred, 1)))
+            K = fx.K[axis][sel[:, :, None], sel[:, None, :]]  # (repeats, h, h)
+            K += JITTER * np.mean(np.diagonal(K, axis1=1, axis2=2), axis=1)[:, None, None] * np.eye(h)
+            alpha = np.linalg.solve(K, u_c[sel, axis][:, :, None])[:, :, 0]
+            pred = np.einsum("rh,rhv->rv", alpha, fx.Ks[axis][sel])  # equilibrium: zero prior mean
+            err += np.mean((pred - u_v[None, :, axis]) ** 2, axis=1) / var_v[axis]
+        out[:, j] = err / 2
     return out
 
 
@@ -227,8 +235,8 @@ def experiment(s: TrackingSession, repeats: int = 100, hs=EXP_H, seed: int = 0) 
                 rep_idx = rep_idx[quad[rep_idx] == q_valid]
             valid = _uniform(rep_idx, EXP_VALIDATION_POINTS)
             fx = _fixed(s, cand, valid, naive)
-            for _ in range(repeats):
-                curves.append(_smse_curve(fx, s.u[cand], s.u[valid], rng.permutation(cand.size), hs))
-        c = np.array(curves)
+            orders = np.array([rng.permutation(cand.size) for _ in range(repeats)])
+            curves.append(_smse_curves(fx, s.u[cand], s.u[valid], orders, hs))
+        c = np.concatenate(curves)
         out[scenario] = {"mean": c.mean(0).tolist(), "sd": c.std(0).tolist(), "candidates": int(cand.size)}
     return out
