@@ -213,7 +213,7 @@ def _smse_curves(fx: _Fixed, u_c: np.ndarray, u_v: np.ndarray, orders: np.ndarra
     return out
 
 
-def experiment(s: TrackingSession, repeats: int = 100, hs=EXP_H, seed: int = 0) -> dict:
+def experiment(s: TrackingSession, repeats: int = 100, hs=EXP_H, seed: int = 0, naive_pool: int = NAIVE_POOL) -> dict:
     """Mean and SD of the SMSE over h for identical and different workspace regions (Fig. 3.11)."""
     missing = [r for r in (*EXP_TRAIN_REPS, *EXP_VALID_REPS) if r not in s.repetitions]
     if missing:
@@ -227,7 +227,7 @@ def experiment(s: TrackingSession, repeats: int = 100, hs=EXP_H, seed: int = 0) 
         if cand.size < max(hs):
             raise ValueError(f"{s.path}: {scenario} regions: only {cand.size} training candidates "
                              f"(need {max(hs)})")
-        naive = _naive(s, _uniform(cand, NAIVE_POOL), "xv", seed)
+        naive = _naive(s, _uniform(cand, naive_pool), "xv", seed)
         curves = []
         for rep in EXP_VALID_REPS:
             rep_idx = s.select([rep])

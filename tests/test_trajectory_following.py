@@ -1,0 +1,149 @@
+"""Chapter 3 on the rig: the tracking protocol, its session in lockstep, the analyses on recordings."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from hicdev.analysis.bayesian import study
+from hicdev.analysis.bayesian.sessions import TrackingSession, downsample, read_tracking_session
+from hicdev.cli import main
+from hicdev.config import ConfigError, load_rig
+from hicdev.experiment.engine import run_protocol
+from hicdev.experiment.plan import expand
+from hicdev.experiment.schema import check_against_rig, load_protocol, parse_protocol
+from hicdev.experiment.tracking import PathProgress
+from hicdev.models.tasks import reference_plan
+
+ROOT = Path(__file__).resolve().parents[1]
+PROTOCOL = ROOT / "protocols" / "trajectory_following.toml"
+RIG_CH3 = ROOT / "rigs" / "linear-axes-arm-ch3.toml"
+TABLE_3_2_HIGH = {"d": 48.07, "k": 576.8}  # x1, high stiffness
+
+
+@pytest.fixture(autouse=True)
+def one_blas_thread():
+    """As hicdev analyze bayesian runs: BLAS threads fight on the shared 2-core machine."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        yield
+
+
+def test_protocol_file_is_the_thesis_design_and_refuses_another_admittance():
+    proto = load_protocol(PROTOCOL)
+    task = proto.task
+    assert (task.kind, task.repetitions, task.admittance_mass, task.admittance_damping) == \
+        ("tracking", 15, (5.0, 5.0), (15.0, 15.0))
+    plan = expand(proto, 4)
+    assert [t.trial for t in plan.trials] == list(range(1, 16)) and all(not t.perturbed for t in plan.trials)
+    check_against_rig(proto, load_rig(RIG_CH3))
+    with pytest.raises(ConfigError, match=r"task.admittance_damping: the protocol needs \[15.0, 15.0\], the rig "
+                                          r"renders admittance.damping = \[20.0, 20.0\]"):
+        check_against_rig(proto, load_rig(ROOT / "rigs" / "linear-axes-arm.toml"))
+
+
+def test_tracking_takes_no_perturbation_and_the_others_need_one():
+    with pytest.raises(ConfigError, match="the tracking task has no perturbation"):
+        parse_protocol('[protocol]\nname = "x"\n[task]\nkind = "tracking"\n[perturbation]\nkind = "force"\n'
+                       'amplitude = 1.0\nT_rho1 = 0.07\nT_pert = 0.175\nonset_x2 = 0.4\nangles_deg = [15]\n')
+    with pytest.raises(ConfigError, match=r"perturbation: the static task needs a \[perturbation\] table"):
+        parse_protocol('[protocol]\nname = "x"\n[task]\nkind = "static"\npositions = [[0.0, 0.45]]\n')
+
+
+def test_path_progress_completes_once_at_the_end_and_never_jumps_at_the_crossings():
+    prog = PathProgress((0.0, 0.0), 0.04)
+    path = reference_plan((0.0, 0.0)).x  # the smoothed desired path the arm follows, not the raw one
+    done_at, last = [], 0
+    for k, (x1, x2) in enumerate(path[::5]):
+        if prog.update(x1, x2):
+            done_at.append(k)
+            prog.restart()
+        assert prog.index >= last or done_at  # forward only
+        # 0.5 mm of path per 5 ms step; where the smoothed path cuts a corner of the raw one the
+        # nearest point moves faster, but never by the ~4 cm to another branch at a crossing
+        assert prog.index - last < 0.02 / 0.001
+        last = prog.index
+    assert len(done_at) == 1 and done_at[0] >= len(path[::5]) - 3
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """Two repetitions on the emulated rig with the chapter-3 high-stiffness arm, lockstep."""
+    text = PROTOCOL.read_text().replace("repetitions = 15", "repetitions = 2")
+    proto = parse_protocol(text, "two_repetitions.toml")
+    out = tmp_path_factory.mktemp("ch3") / "two.mcap"
+    run = run_protocol(proto, load_rig(RIG_CH3), lockstep=True, seed=3, out=out)
+    assert run.completed
+    return read_tracking_session(out)
+
+
+def test_session_records_two_repetitions_at_the_arms_pace_and_its_truth(session):
+    assert session.repetitions == [1, 2]
+    dur = [len(session.select([r])) * 1e-3 for r in (1, 2)]
+    period = reference_plan().duration  # 8 pi rad at 2.618 rad/s
+    assert dur[1] == pytest.approx(period, abs=0.05)  # the second follows without pause
+    assert dur[0] == pytest.approx(period, abs=0.05)  # the first without its lead-in
+    i = session.select([1, 2])
+    assert session.alpha_k == 16800.0
+    # the truth is the arm's: its stiffness profile near Table 3.2 (our arm has no internal model of the
+    # handle, docs/chapter3.md), the hand near its desired path
+    assert np.mean(session.true_k[i, 0]) == pytest.approx(TABLE_3_2_HIGH["k"], rel=0.2)
+    assert np.mean(session.true_d[i, 0]) == pytest.approx(TABLE_3_2_HIGH["d"], rel=0.2)
+    assert 1e-4 < np.sqrt(np.mean((session.x[i] - session.xd[i]) ** 2)) < 0.01
+    # the force drives the admittance: M x'' + D x' (eq. 3.40) explains it
+    adm = 5.0 * session.ddx[i] + 15.0 * session.dx[i]
+    assert np.corrcoef(adm[:, 0], session.u[i, 0])[0, 1] > 0.9
+
+
+def test_simulation_grid_and_intention_on_the_recorded_session(session):
+    grid = study.simulation_grid(session, "t", grid_d=(20.0, 45.0), grid_k=(300.0, 600.0))
+    assert np.array(grid["smse"]).shape == (2, 2) and np.isfinite(grid["msll"]).all()
+    assert 0.0 < grid["naive_smse"] < 1.0 and grid["training_points"] == pytest.approx(3 * 19.2, abs=2)
+    near = study.near_truth(grid)
+    assert near["cells"] == 1  # mu_d 45, mu_k 600 (truth ~42, ~510); mu_d 20 and mu_k 300 are > 30 % off
+    it = study.intention(session, "t")
+    assert it["high"]["rms_xd_error_m"] < 3 * it["rms_x_error_m"]
+    assert 0 < it["high"]["mean_sd_m"] < 1e-3  # prior SD of x_d: 1 mm
+
+
+def synthetic_session(reps=15, seed=0) -> TrackingSession:
+    """15 repetitions of the reference path with a known impedance force about it, plus noise."""
+    rng = np.random.default_rng(seed)
+    plan = reference_plan()
+    step = 10  # 100 Hz
+    xd, vd, ad = (np.tile(a[::step], (reps, 1)) for a in (plan.x, plan.v, plan.a))
+    n = len(xd)
+    t = np.arange(n) * step * 1e-3
+    lag = 3
+    x, dx, ddx = (np.roll(a, lag, 0) for a in (xd, vd, ad))
+    u = 2.0 * (ad - ddx) + 20.0 * (vd - dx) + 100.0 * (xd - x) + 0.01 * rng.standard_normal((n, 2))
+    rep = np.repeat(np.arange(1, reps + 1), len(plan.x[::step]))
+    return TrackingSession("synthetic", t, x, dx, ddx, u, rep, (0.0, 0.45))
+
+
+def test_experiment_smse_falls_with_the_training_points():
+    res = study.experiment(synthetic_session(), repeats=3, hs=(2, 10, 40), naive_pool=40)
+    ident, diff = res["identical"]["mean"], res["different"]["mean"]
+    assert ident[0] > ident[1] > ident[2], ident
+    assert diff[2] >= ident[2] and diff[0] > diff[2], (ident, diff)  # unseen regions predict worse
+    assert res["identical"]["candidates"] > res["different"]["candidates"] > 40
+
+
+def test_downsample_picks_the_nearest_samples_of_the_grid():
+    t = np.arange(0, 10, 0.001)
+    idx = downsample(t, np.arange(2000, 7000), 10.0)
+    np.testing.assert_allclose(np.diff(t[idx]), 0.1, atol=1e-9)
+    assert idx[0] == 2000
+
+
+def test_cli_refuses_a_session_that_is_not_trajectory_following(tmp_path):
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not an mcap")
+    res = CliRunner().invoke(main, ["analyze", "bayesian", str(bad)])
+    assert res.exit_code == 1 and "cannot read the recording" in res.output
+    res = CliRunner().invoke(main, ["analyze", "bayesian", str(tmp_path / "missing.mcap")])
+    assert res.exit_code == 1 and "no such recording" in res.output
