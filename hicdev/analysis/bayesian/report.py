@@ -168,25 +168,29 @@ def _plot_grid(path: Path, grid: dict, title: str) -> Path:
 
 
 def _plot_intention(path: Path, r: dict, gamma: str) -> Path:
+    """Left: the paths in the plane; right: x1 against the true x_d,1 over time, inferred +- 5 SD."""
     fig = Figure(figsize=(11, 4.5))
     ax_xy, ax_t = fig.subplots(1, 2)
     x, t = np.array(r["x"]), np.array(r["t"])
+    ref = np.array(r["true_xd"]) if "true_xd" in r else x  # without truth: relative to the measured x
+    ref_name = "true x_d,1" if "true_xd" in r else "x1"
     ax_xy.plot(x[:, 0], x[:, 1], color="0.6", lw=1, label="measured x")
     if "true_xd" in r:
-        xd = np.array(r["true_xd"])
-        ax_xy.plot(xd[:, 0], xd[:, 1], "k--", lw=1, label="true x_d")
-        ax_t.plot(t, xd[:, 0], "k--", lw=1, label="true x_d,1")
+        ax_xy.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="true x_d")
+        ax_t.plot(t, 1e3 * (x[:, 0] - ref[:, 0]), color="0.6", lw=1, label="measured x1")
     for name, color in (("low", "tab:orange"), ("high", "tab:blue")):
         m, sd = np.array(r[name]["xd"]), np.array(r[name]["sd"])
         ax_xy.plot(m[:, 0], m[:, 1], color=color, lw=1, label=f"inferred x_d ({name} EMVs)")
-        ax_t.plot(t, m[:, 0], color=color, lw=1, label=f"{name} EMVs +- 5 SD")
-        ax_t.fill_between(t, m[:, 0] - 5 * sd[:, 0], m[:, 0] + 5 * sd[:, 0], color=color, alpha=0.25)
+        e = 1e3 * (m[:, 0] - ref[:, 0])
+        ax_t.plot(t, e, color=color, lw=1, label=f"inferred x_d,1, {name} EMVs (+- 5 SD)")
+        ax_t.fill_between(t, e - 5e3 * sd[:, 0], e + 5e3 * sd[:, 0], color=color, alpha=0.2)
     ax_xy.set_aspect("equal")
     ax_xy.set_xlabel("x1 [m]")
     ax_xy.set_ylabel("x2 [m]")
     ax_xy.legend(fontsize=7)
+    ax_t.axhline(0.0, color="k", lw=0.5)
     ax_t.set_xlabel("t [s]")
-    ax_t.set_ylabel("x1 [m]")
+    ax_t.set_ylabel(f"minus {ref_name} [mm]")
     ax_t.legend(fontsize=7)
     fig.suptitle(f"inferred desired trajectory, gamma = {gamma}, high-stiffness arm")
     return _save(fig, path)
