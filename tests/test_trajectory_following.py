@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -147,3 +151,51 @@ def test_cli_refuses_a_session_that_is_not_trajectory_following(tmp_path):
     assert res.exit_code == 1 and "cannot read the recording" in res.output
     res = CliRunner().invoke(main, ["analyze", "bayesian", str(tmp_path / "missing.mcap")])
     assert res.exit_code == 1 and "no such recording" in res.output
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("can_remote") is None,
+                    reason="python-can-remote is not installed (pip install python-can-remote): "
+                           "no cross-process bus without SocketCAN")
+def test_tracking_protocol_in_two_processes_equals_one_process(tmp_path):
+    """hicdev emulate (the chapter-3 arm) and hicdev run (client rig file) over python-can-remote and the
+    participant link, lockstep, one repetition: the arm hears the reference, the repetition ends, and
+    /axes equal the same protocol run in one process."""
+    from test_cross_process import HICDEV, REPO, SLACK, START_TIMEOUT, free_port, read, start, stop, \
+        wait_for_line, wait_for_port
+
+    from hicdev.recording.reader import read_recording
+
+    bus_port, link = free_port(), f"127.0.0.1:{free_port()}"
+    url = f"remote:ws://127.0.0.1:{bus_port}/"
+    proto = tmp_path / "one_repetition.toml"
+    proto.write_text(PROTOCOL.read_text().replace("repetitions = 15", "repetitions = 1"))
+    rig = tmp_path / "client.toml"
+    rig.write_text((ROOT / "rigs" / "linear-axes-arm-ch3-client.toml").read_text().replace("127.0.0.1:47001", link))
+    out = tmp_path / "two.mcap"
+    procs = []
+    try:
+        server = start([sys.executable, "-m", "can_remote", "--interface=virtual", "--channel=0",
+                        f"--port={bus_port}", "--host=127.0.0.1"], tmp_path / "server.log")
+        procs.append(server)
+        wait_for_port(bus_port, server, START_TIMEOUT)
+        emulator = start([*HICDEV, "emulate", "linear-axes", "--rig", str(RIG_CH3), "--bus", url, "--lockstep",
+                          "--instructions", link, "--seed", "3"], tmp_path / "emulate.log")
+        procs.append(emulator)
+        wait_for_line(emulator, emulator.log_path, "emulating", START_TIMEOUT)
+        client = subprocess.run([*HICDEV, "run", str(proto), "--rig", str(rig), "--bus", url, "--lockstep",
+                                 "--seed", "3", "--out", str(out)],
+                                cwd=REPO, capture_output=True, text=True, timeout=120.0 * SLACK)
+        assert client.returncode == 0, f"client failed:\n{client.stderr}\nemulator:\n{read(emulator)}"
+        assert "1 trials completed (0 perturbed), 0 incomplete" in client.stderr, client.stderr
+        assert stop(emulator) == 0, read(emulator)
+    finally:
+        for proc in reversed(procs):
+            stop(proc, signal.SIGTERM if proc is procs[0] else signal.SIGINT)
+    two = read_recording(out)
+    assert "trial.repetition_end" in [e["kind"] for e in two.events]
+    one = read_recording(run_protocol(parse_protocol(proto.read_text(), str(proto)), load_rig(RIG_CH3),
+                                      lockstep=True, seed=3, out=tmp_path / "one.mcap").out)
+    a, b = one.channels["/axes"], two.channels["/axes"]
+    for field in a:
+        assert np.array_equal(a[field], b[field]), f"/axes {field} differs from the one-process run"
