@@ -114,6 +114,25 @@ def test_simulation_grid_and_intention_on_the_recorded_session(session):
     assert 0 < it["high"]["mean_sd_m"] < 1e-3  # prior SD of x_d: 1 mm
 
 
+@pytest.mark.slow
+def test_cli_json_and_plots_of_a_simulation_session(session, tmp_path):
+    import json
+
+    res = CliRunner().invoke(main, ["analyze", "bayesian", session.path, "--json", "--report", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output)
+    assert set(out) == {"simulation", "intention"}  # two repetitions: no experiment
+    for gamma in ("x", "t"):
+        grid = out["simulation"][gamma]["high"]
+        assert np.array(grid["smse"]).shape == (10, 10) and np.array(grid["msll"]).shape == (10, 10)
+        assert grid["mu_d"][0] == 5.0 and grid["mu_d"][-1] == 50.0 and grid["mu_k"][-1] == 1000.0
+        for key in ("naive_smse", "naive_msll", "true_d", "true_k"):
+            assert np.isfinite(grid[key])
+    assert out["intention"]["rms_xd_error_m"] > 0 and out["intention"]["rms_x_error_m"] > 0
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert pngs == ["intention_t.png", "intention_x.png", "simulation_t_high.png", "simulation_x_high.png"]
+
+
 def synthetic_session(reps=15, seed=0) -> TrackingSession:
     """15 repetitions of the reference path with a known impedance force about it, plus noise."""
     rng = np.random.default_rng(seed)
