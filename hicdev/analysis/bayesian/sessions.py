@@ -9,7 +9,8 @@ One MCAP file per session (a resumed session is not joined here). From the recor
   and moved onto the positions' time base by the session's ``force_lag_s``;
 - per repetition (trial) its samples: from its ``phase.tracking`` event (for the first, after
   the ``lead_in`` the participant was told, while they get going) to its
-  ``trial.repetition_end``; repetitions without one (a timeout) are left out;
+  ``trial.repetition_end``; repetitions without one (a timeout) are left out, and so is the last
+  half Savitzky-Golay window before the admittance turns off (the cart's stop);
 - ground truth (emulated arm only): ``/truth/desired`` (desired hand position, diagonal of the
   Cartesian D_x, K_x) interpolated onto the samples, and the arm's ``alpha_k``.
 """
@@ -110,6 +111,11 @@ def read_tracking_session(path: str | Path) -> TrackingSession:
     dx = savgol_filter(x, w, SG_ORDER, 1, period)
     ddx = savgol_filter(x, w, SG_ORDER, 2, period)
     rep = _repetitions(rec.events, t, path)
+    # the cart stops when the admittance turns off after the last repetition: the filter's half
+    # window before it would smear that stop into the velocities and accelerations of the repetition
+    for e in rec.events:
+        if e.get("kind") == "admittance.off":
+            rep[(t > e["t"] - (w // 2 + 1) * period) & (t <= e["t"] + 1e-7)] = 0
     text = md.get("text", "")
     center = _center(text, origin)
     sess = TrackingSession(str(path), t, x, dx, ddx, u, rep, center)
