@@ -519,7 +519,7 @@ def model_wrist_fit(out: str | None, seed: int | None, trials: int, duration: fl
 
 @main.group()
 def analyze() -> None:
-    """Analyses of recorded sessions (chapter 4)."""
+    """Analyses of recorded sessions (chapters 3 and 4)."""
 
 
 @analyze.command("impedance")
@@ -568,6 +568,15 @@ from hicdev.tools import commands as _tools  # noqa: E402
 
 for _cmd in (_tools.scan, _tools.zero, _tools.rigs):
     main.add_command(_cmd)
+
+
+def _register_bayesian() -> None:
+    from hicdev.analysis.bayesian.command import analyze_bayesian
+
+    analyze.add_command(analyze_bayesian)
+
+
+_register_bayesian()
 
 
 if __name__ == "__main__":
