@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -22,14 +23,22 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parents[1]
 
 
-def run(checkout: Path, script: list[str]) -> tuple[float, str]:
-    """Process wall time (imports included, the same on both sides) and the script's last output line."""
+def _child_cpu() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def run(checkout: Path, script: list[str]) -> tuple[float, float, str]:
+    """Process wall and CPU time (imports included, the same on both sides) and the script's last line.
+
+    CPU time is the steadier measure on a loaded machine: other processes stretch the wall time.
+    """
     env = dict(os.environ, PYTHONPATH=str(checkout))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _child_cpu()
     out = subprocess.run([sys.executable, str(checkout / script[0]), *script[1:]], cwd=checkout, env=env,
                          check=True, capture_output=True, text=True).stdout
     lines = [ln for ln in out.splitlines() if ln.strip()]
-    return time.perf_counter() - t0, lines[-1] if lines else ""
+    return time.perf_counter() - t0, _child_cpu() - c0, lines[-1] if lines else ""
 
 
 def main() -> int:
@@ -43,15 +52,20 @@ def main() -> int:
         ap.error("give the benchmark after --")
     sides = {"base": args.base.resolve(), "this": HERE}
     walls: dict[str, list[float]] = {k: [] for k in sides}
+    cpus: dict[str, list[float]] = {k: [] for k in sides}
     for r in range(args.rounds):
         for name in (("base", "this") if r % 2 == 0 else ("this", "base")):
-            w, last = run(sides[name], script)
+            w, c, last = run(sides[name], script)
             walls[name].append(w)
-            print(f"round {r + 1} {name}: {w:.2f} s   | {last}", flush=True)
-    for name, ws in walls.items():
-        print(f"RESULT {name} best {min(ws):.2f} s, median {statistics.median(ws):.2f} s ({sides[name]})")
-    print(f"RESULT this/base best ratio {min(walls['this']) / min(walls['base']):.3f}, median ratio "
-          f"{statistics.median(walls['this']) / statistics.median(walls['base']):.3f}")
+            cpus[name].append(c)
+            print(f"round {r + 1} {name}: wall {w:.2f} s, cpu {c:.2f} s   | {last}", flush=True)
+    for name in sides:
+        ws, cs = walls[name], cpus[name]
+        print(f"RESULT {name} wall best {min(ws):.2f} s, median {statistics.median(ws):.2f} s; cpu best "
+              f"{min(cs):.2f} s, median {statistics.median(cs):.2f} s ({sides[name]})")
+    for label, d in (("wall", walls), ("cpu", cpus)):
+        print(f"RESULT this/base {label}: best ratio {min(d['this']) / min(d['base']):.3f}, median ratio "
+              f"{statistics.median(d['this']) / statistics.median(d['base']):.3f}")
     return 0
 
 
