@@ -45,10 +45,10 @@ def test_emulate_cyton_serves_a_pty_at_a_stable_link(tmp_path):
 def test_emulate_cyton_refuses_options_of_the_can_rig_and_bad_values():
     runner = CliRunner()
     out = runner.invoke(main, ["emulate", "cyton", "--lockstep"])
-    assert out.exit_code == 2 and "wall clock" in out.output
+    assert out.exit_code == 1 and "wall clock" in out.output
     out = runner.invoke(main, ["emulate", "cyton", "--activation", "2,0"])
-    assert out.exit_code == 2 and "[0, 1]" in out.output
+    assert out.exit_code == 1 and "[0, 1]" in out.output
     out = runner.invoke(main, ["emulate", "cyton", "--fault", "loose:9"])
-    assert out.exit_code == 2 and "channel 1-8" in out.output
+    assert out.exit_code == 1 and "channel 1-8" in out.output
     out = runner.invoke(main, ["emulate", "cyton", "--seed", "-1"])
-    assert out.exit_code == 2 and ">= 0" in out.output
+    assert out.exit_code == 1 and ">= 0" in out.output
