@@ -18,11 +18,9 @@ import math
 import struct
 from typing import Callable
 
-import canopen
-
 from hicdev.devices import DeviceError, DeviceEvent
-from hicdev.drivers.canopen import (NMT_STATE_NAMES, EmcyConsumer, HeartbeatConsumer, SdoClient, emcy_is_warning,
-                                    emcy_text, nmt_command)
+from hicdev.drivers.canopen import nmt_command
+from hicdev.drivers.node import CanopenNode
 from hicdev.specs import spec_path
 from hicdev.specs.copley_units import to_drive
 from hicdev.wire.port import CanPort
@@ -78,7 +76,7 @@ _TPDO1 = struct.Struct("<Hl")  # statusword, position actual
 _INT32 = (-(1 << 31), (1 << 31) - 1)
 
 
-class CiA402Drive:
+class CiA402Drive(CanopenNode):
     """One CiA 402 axis (a Copley amplifier) on a shared :class:`CanPort`; implements ``devices.Axis``.
 
     ``counts_per_m`` may be negative to flip the axis. ``following_error_m``
@@ -107,6 +105,8 @@ class CiA402Drive:
     PDO_USES: dict[tuple[int, int], str] = {
         (0x6040, 0): "rpdo", (0x607A, 0): "rpdo", (0x6041, 0): "tpdo", (0x6064, 0): "tpdo",
     }
+    DEVICE_PROFILE = DEVICE_PROFILE_402
+    DEVICE_KIND = "CiA 402 drive"
     RPDO1_MAP = (0x60400010, 0x607A0020)
     TPDO1_MAP = (0x60410010, 0x60640020)
 
@@ -136,23 +136,14 @@ class CiA402Drive:
             raise ValueError(f"{name}: following_error_m and quick_stop_decel must be > 0")
         if not 0 <= quick_stop_option <= 8:
             raise ValueError(f"{name}: quick stop option {quick_stop_option} is not a CiA 402 option (0..8)")
-        self.port = port
-        self.node_id = node_id
-        self.name = name
+        super().__init__(port, node_id, name, eds or eds_path(), heartbeat_ms, events, sdo_timeout, state_timeout)
         self.counts_per_m = float(counts_per_m)
         self._inv_cpm = 1.0 / self.counts_per_m
         self.cycle_period_us = int(cycle_period_us)
         self._period = self.cycle_period_us * 1e-6
-        self.heartbeat_ms = int(heartbeat_ms)
         self.following_error_m = float(following_error_m)
         self.quick_stop_decel = float(quick_stop_decel)
         self.quick_stop_option = int(quick_stop_option)
-        self.state_timeout = state_timeout
-        self.events = events
-        self.od = canopen.import_od(eds or eds_path(), node_id)
-        self.sdo = SdoClient(port, node_id, sdo_timeout, self.od)
-        self._hb = HeartbeatConsumer(port, node_id, self._on_heartbeat)
-        self._emcy = EmcyConsumer(port, node_id, self._on_emcy)
         self._rpdo_cob = 0x200 + node_id
         self._tpdo_cob = 0x180 + node_id
         port.subscribe(self._tpdo_cob, self._on_tpdo)
@@ -160,11 +151,6 @@ class CiA402Drive:
         self._pack = _RPDO1.pack
         self._unpack = _TPDO1.unpack_from
 
-        self._configured = False
-        self._started = False          # NMT operational, as far as we know
-        self._seen_operational = False # a heartbeat has confirmed it since
-        self._hb_timeout = 0.0         # 0: supervision off
-        self._hb_lost = False
         self._controlword = CW_DISABLE_VOLTAGE
         self._target_counts = 0
         self._statusword = 0
@@ -179,40 +165,6 @@ class CiA402Drive:
         self._rx_count = 0
         self._pending = False
         self._fresh = False
-        self.last_emcy: tuple[int, int, bytes] | None = None
-
-    # ------------------------------------------------------------------ events
-    def _emit(self, kind: str, message: str, critical: bool = True, disable_now: bool = False, **data) -> None:
-        """Report upward; ``disable_now`` for a drive that cannot be trusted to brake, or is gone."""
-        if self.events is not None:
-            self.events(DeviceEvent(self.name, kind, message, self.port.now(), data, critical, disable_now))
-
-    def _on_heartbeat(self, state: int, now: float) -> None:
-        if self._hb_lost:
-            self._hb_lost = False
-            self._emit("heartbeat", f"heartbeat of node {self.node_id} is back ({NMT_STATE_NAMES.get(state)})",
-                       critical=False)
-        if state == 0x00:
-            if self._configured:
-                self._emit("state", f"node {self.node_id} booted again: its configuration is lost",
-                           disable_now=True, node=self.node_id)
-            self._configured = self._started = self._seen_operational = False
-        elif state == 0x05:
-            self._seen_operational = self._started
-        elif self._seen_operational:  # not a heartbeat still in flight from before our NMT start
-            self._started = self._seen_operational = False
-            self._emit("state", f"node {self.node_id} left NMT operational "
-                                f"({NMT_STATE_NAMES.get(state, hex(state))})", disable_now=True, node=self.node_id)
-
-    def _on_emcy(self, code: int, reg: int, manuf: bytes) -> None:
-        self.last_emcy = (code, reg, manuf)
-        if code == 0:
-            self._emit("emcy", "EMCY 0x0000: error reset", critical=False, code=0, register=reg)
-        else:
-            warning = emcy_is_warning(code)
-            self._emit("emcy", f"EMCY 0x{code:04X} ({emcy_text(code)}), error register 0x{reg:02X}"
-                       + (" (a warning: the drive can still brake)" if warning else ""),
-                       disable_now=not warning, code=code, register=reg, manufacturer=manuf.hex())
 
     def _on_tpdo(self, msg) -> None:
         data = msg.data
@@ -225,33 +177,9 @@ class CiA402Drive:
         self._rx_count += 1
         self._pending = True
 
-    # ------------------------------------------------------------------ bring-up
-    def find(self, timeout: float = 2.0) -> None:
-        """Find the drive whether it booted before or after now: boot-up or heartbeat, else reset communication."""
-        port = self.port
-        port.poll(0.0)
-        deadline = port.wall() + timeout
-        if not self._hb.frames:
-            seen = lambda: self._hb.frames > 0  # noqa: E731
-            if not port.wait_until(seen, min(0.05, timeout / 4)):
-                while not self._hb.frames:
-                    left = deadline - port.wall()
-                    if left <= 0:
-                        raise DeviceError(f"{self.name}: no CANopen node {self.node_id} on the bus: no boot-up or "
-                                          f"heartbeat within {timeout:g} s, also after NMT reset communication")
-                    nmt_command(port, "reset communication", self.node_id)
-                    port.wait_until(seen, min(0.2, left))
-        if self._hb.state == 0x04:  # NMT stopped answers no SDO
-            nmt_command(port, "pre-operational", self.node_id)
-        device_type = self._read(0x1000)
-        if device_type & 0xFFFF != DEVICE_PROFILE_402:
-            raise DeviceError(f"{self.name}: node {self.node_id} has device type 0x{device_type:08X}, "
-                              f"not a CiA 402 drive (profile {device_type & 0xFFFF})")
-
     def configure(self) -> None:
         """Copley desired state 30, CSP mode, cycle, heartbeat, limits, PDO maps; then NMT start."""
-        nmt_command(self.port, "pre-operational", self.node_id)
-        self._started = self._seen_operational = False
+        self.pre_operational()
         self._write(0x2300, 0, DESIRED_STATE_CANOPEN)
         self._write(0x6060, 0, MODE_CSP)
         self._wait_for(lambda: self._read(0x6061) == MODE_CSP, "0x6061 mode display to show CSP (8)")
@@ -276,47 +204,7 @@ class CiA402Drive:
         for comm, cob in ((0x1401, 0x300), (0x1801, 0x280)):
             if comm in self.od:
                 self._write(comm, 1, 0x80000000 | (cob + self.node_id))
-        nmt_command(self.port, "start", self.node_id)
-        self._started = self._configured = True
-        self._hb_timeout = 3e-3 * self.heartbeat_ms
-        self._hb.last_time = self.port.now()  # supervision starts now, with the period just set
-        self._hb_lost = False
-
-    def _map_pdo(self, comm: int, mapping: int, cob: int, ttype: int, entries: tuple[int, ...]) -> None:
-        """The CiA 301 procedure: disable, clear, write entries, set count, enable; then read back."""
-        self._write(comm, 1, 0x80000000 | cob)
-        self._write(mapping, 0, 0)
-        for k, entry in enumerate(entries, 1):
-            self._write(mapping, k, entry)
-        self._write(mapping, 0, len(entries))
-        self._write(comm, 2, ttype)
-        self._write(comm, 1, cob)
-        got = tuple(self._read(mapping, k) for k in range(1, self._read(mapping, 0) + 1))
-        if got != entries:
-            raise DeviceError(f"{self.name}: PDO map 0x{mapping:04X} reads back "
-                              f"{[hex(e) for e in got]}, wrote {[hex(e) for e in entries]}")
-
-    # ------------------------------------------------------------------ SDO helpers
-    def _check_use(self, index: int, sub: int, how: str) -> None:
-        mode = self.USES.get((index, sub))
-        if mode is None or how not in mode:
-            raise DeviceError(f"{self.name}: driver bug: 0x{index:04X}:{sub:02X} used for {how!r} "
-                              "but not declared in CiA402Drive.USES")
-
-    def _read(self, index: int, sub: int = 0):
-        self._check_use(index, sub, "r")
-        return self.sdo.read(index, sub)
-
-    def _write(self, index: int, sub: int, value) -> None:
-        self._check_use(index, sub, "w")
-        self.sdo.write(index, sub, value)
-
-    def _wait_for(self, done: Callable[[], bool], what: str) -> None:
-        deadline = self.port.wall() + self.state_timeout
-        while not done():
-            if self.port.wall() > deadline:
-                raise DeviceError(f"{self.name}: timed out after {self.state_timeout:g} s waiting for {what}")
-            self.port.poll(0.002)
+        self.start()
 
     def read_statusword(self) -> int:
         """Statusword by SDO upload (works without SYNC); updates :attr:`state`."""
@@ -480,28 +368,6 @@ class CiA402Drive:
             self._emit("fault", f"drive entered {self._state} (statusword 0x{sw:04X})", disable_now=True,
                        statusword=sw)
 
-    def check_heartbeat(self) -> bool:
-        """True if the drive's heartbeat is alive (or not supervised); reports a loss once."""
-        self.port.poll(0.0)
-        if not self._hb_timeout:
-            return True
-        if not self._hb_lost:
-            self._check_silence()
-        return not self._hb_lost
-
-    def _check_silence(self) -> None:
-        silent = self.port.now() - self._hb.last_time
-        if silent > self._hb_timeout:
-            self._heartbeat_lost()
-        elif silent < 0.0:  # the port's clock got a new time base (the loop started)
-            self._hb.last_time = self.port.now()
-
-    def _heartbeat_lost(self) -> None:
-        self._hb_lost = True
-        silent = self.port.now() - self._hb.last_time
-        self._emit("heartbeat_lost", f"no heartbeat from node {self.node_id} for {silent * 1e3:.0f} ms "
-                                     f"(period {self.heartbeat_ms} ms)", disable_now=True, silent_s=silent)
-
     # ------------------------------------------------------------------ properties
     @property
     def position(self) -> float:
@@ -537,14 +403,6 @@ class CiA402Drive:
         """A TPDO arrived that :meth:`read` has not taken yet (the loop waits for it after SYNC)."""
         return self._pending
 
-    @property
-    def heartbeat_alive(self) -> bool:
-        return not self._hb_lost
-
-    @property
-    def nmt_state(self) -> str:
-        return NMT_STATE_NAMES.get(self._hb.state, "UNKNOWN") if self._hb.state is not None else "UNKNOWN"
-
     def close(self) -> None:
         """Disable (best effort: never raises, also on a dead bus) and let go of the port."""
         try:
@@ -561,6 +419,4 @@ class CiA402Drive:
             pass
         for arb, fn in ((self._tpdo_cob, self._on_tpdo),):
             self.port.unsubscribe(arb, fn)
-        self._hb.close()
-        self._emcy.close()
-        self.sdo.close()
+        self._release()
