@@ -121,3 +121,49 @@ class EmgSource(Protocol):
     def channels(self) -> tuple[str, ...]: ...  # channel labels, e.g. ("FCR", "ECRL", "ch3", ...)
     @property
     def alive(self) -> bool: ...           # False once the link ended (closed, vanished, stalled)
+
+
+@runtime_checkable
+class WristEncoder(Protocol):
+    """An angle sensor on a rotary handle (the wrist rig's encoders)."""
+
+    name: str
+
+    def zero(self) -> None: ...            # the angle reads 0 here from now on
+    def read(self) -> None: ...
+    @property
+    def angle(self) -> float: ...          # rad, last sampled
+    @property
+    def velocity(self) -> float: ...       # rad/s, from consecutive samples
+    @property
+    def fresh(self) -> bool: ...           # the last read() took a new sample
+    @property
+    def pending(self) -> bool: ...         # a new sample arrived that read() has not taken yet
+    @property
+    def healthy(self) -> bool: ...         # no alarm and the sensor is heard
+
+
+@runtime_checkable
+class WristActuator(Protocol):
+    """A torque-controlled motor on a rotary handle with a torque sensor (the wrist rig's actuators)."""
+
+    name: str
+
+    def enable(self) -> None: ...
+    def disable(self) -> None: ...
+    def emergency_stop(self) -> None: ...  # torque zero and the motor off now, never blocks
+    def set_torque(self, torque: float) -> None: ...  # N m, staged, sent by write()
+    def read(self) -> None: ...
+    def write(self) -> None: ...
+    @property
+    def commanded_torque(self) -> float: ...  # N m, as sent (after the converter's resolution)
+    @property
+    def measured_torque(self) -> float: ...   # N m, the torque sensor's last sample
+    @property
+    def enabled(self) -> bool: ...
+    @property
+    def fault(self) -> bool: ...              # the amplifier reports a fault
+    @property
+    def fresh(self) -> bool: ...
+    @property
+    def pending(self) -> bool: ...

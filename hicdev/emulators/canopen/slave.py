@@ -51,6 +51,8 @@ class CanopenSlave(SyncedNode):
         self.pdo = PdoEngine(self.od, self)
         self.emcy = EmcyProducer(self.od, self)
         self.consumer = HeartbeatConsumer()
+        if (0x1001, 0) in self.od and (0x1001, 0) not in self._LIVE:
+            self.od.getters[(0x1001, 0)] = lambda: self.emcy.register  # the error register is always live
         hooks = self.od.hooks
         hooks[(0x1006, 0)] = self._set_cycle_period
         hooks[(0x1017, 0)] = self._set_heartbeat

@@ -1,0 +1,50 @@
+"""One emulated wrist handle: the I/O module and the encoder counter on the bus, the hardware behind them.
+
+I/O module analog out -> amplifier command, digital out bit 0 -> enable;
+amplifier current x torque constant -> motor torque on the handle; the hand's
+torque through the TRT-100 -> analog in; amplifier fault -> digital in bit 0;
+the handle's angle -> quadrature lines -> the counter module. Ground truth
+(true angle, current, torques) is in the models' attributes.
+"""
+
+from __future__ import annotations
+
+from hicdev.emulators.cia401 import IoModule
+from hicdev.emulators.cia406 import EncoderModule
+from hicdev.emulators.node import NodeGroup
+from hicdev.models.quadrature import QuadratureEncoder
+from hicdev.models.wrist_hardware import BrushAmplifier, TorqueSensor, WristHandle
+
+FAULT_LINE, ENABLE_LINE = 0x01, 0x01  # digital in bit 0, digital out bit 0 (this rig's wiring)
+
+
+class WristHandleSim(NodeGroup):
+    """The nodes of one handle; :attr:`hand_torque` (N m) is what the person applies."""
+
+    def __init__(self, io_node: int, encoder_node: int, seed: int = 0, period: float = 0.001,
+                 sensor_noise: float | None = None):
+        self.amplifier = BrushAmplifier()
+        self.handle = WristHandle()
+        self.sensor = TorqueSensor(seed=seed) if sensor_noise is None else TorqueSensor(noise=sensor_noise, seed=seed)
+        self.quadrature = QuadratureEncoder()
+        self.io = IoModule(io_node)
+        self.encoder = EncoderModule(encoder_node, self.quadrature)
+        self.hand_torque = 0.0
+        super().__init__([self.io, self.encoder], period)
+        self._sample_inputs()
+
+    def power_on(self) -> None:
+        for node in self.nodes:
+            node.power_on()
+
+    def _sample_inputs(self) -> None:
+        self.io.set_inputs(self.sensor.volts(self.handle.hand_torque), FAULT_LINE if self.amplifier.fault else 0)
+
+    def advance(self, dt: float) -> None:
+        io, amp, handle = self.io, self.amplifier, self.handle
+        amp.enabled = bool(io.digital_out & ENABLE_LINE)
+        current = amp.step(dt, io.analog_out_v)
+        handle.step(dt, current, self.hand_torque)
+        self._sample_inputs()
+        self.encoder.shaft_angle = handle.angle
+        self.encoder.advance(dt)
