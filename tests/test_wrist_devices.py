@@ -383,3 +383,21 @@ def test_io_module_heartbeat_loss_is_reported(wire):
             break
     lost = kinds(b.events, "heartbeat_lost")
     assert lost and lost[0].device == "wrist io"
+
+
+# --------------------------------------------------------------------------- a passive hand at the handle
+
+def test_passive_wrist_pushes_the_handle_to_its_static_deflection_and_the_sensor_reads_it(wire):
+    from hicdev.models.passive_wrist import PassiveWrist
+
+    hand = PassiveWrist(push=0.5, push_start=0.0, push_duration=10.0)
+    b = Bench(wire)
+    b.sim.participant = hand
+    b.sim.handle.set_added_inertia(hand.inertia)
+    hand.reset(0.0, 0.0)
+    b.up()
+    b.cycle(3000)  # 3 s: the 0.5 Nm push against 2 Nm/rad settles (envelope time constant 2 J / b = 0.5 s)
+    assert b.enc.angle == pytest.approx(0.25, abs=0.01)   # 0.5 / 2.0 rad
+    # The sensor carries the hand's torque: push minus the wrist spring, near zero at rest.
+    assert b.act.measured_torque == pytest.approx(b.sim.handle.hand_torque, abs=5 * 0.01 + 11.29 / 32767)
+    assert hand.ground_truth()["stiffness"] == 2.0

@@ -102,17 +102,24 @@ class WristHandle:
         if not inertia > 0 or not damping >= 0 or not torque_constant > 0:
             raise ValueError("handle inertia and torque constant must be > 0, damping >= 0")
         self.inertia, self.damping, self.torque_constant = float(inertia), float(damping), float(torque_constant)
+        self._inv_inertia = 1.0 / self.inertia
         self.angle = float(angle)    # rad
         self.velocity = 0.0          # rad/s
         self.motor_torque = 0.0      # N m, last step
         self.hand_torque = 0.0       # N m, last step: what the torque sensor carries
+
+    def set_added_inertia(self, inertia: float) -> None:
+        """Inertia that turns with the handle from now on (a hand that holds it rigidly), kg m^2."""
+        if not inertia >= 0:
+            raise ValueError(f"added inertia must be >= 0 kg m^2, got {inertia!r}")
+        self._inv_inertia = 1.0 / (self.inertia + inertia)
 
     def step(self, dt: float, current: float, hand_torque: float, substeps: int = 4) -> None:
         """Advance ``dt`` with the motor current (A) and the hand's torque (N m) held (semi-implicit Euler)."""
         tau = self.torque_constant * current
         self.motor_torque, self.hand_torque = tau, hand_torque
         h = dt / substeps
-        inv_j, b = 1.0 / self.inertia, self.damping
+        inv_j, b = self._inv_inertia, self.damping
         v, x = self.velocity, self.angle
         for _ in range(substeps):
             v += h * (tau + hand_torque - b * v) * inv_j
