@@ -362,10 +362,19 @@ def test_io_module_turns_its_outputs_off_by_itself_when_the_controller_goes_sile
     b.port.wait_until(lambda: emcys, 1.0 * wire.slack)
     assert emcys[0] == "3081110000000000"  # EMCY 0x8130 heartbeat error, register 0x11
     assert b.sim.io.nmt_state == 0x7F          # 0x1029 = 0: pre-operational, RPDOs ignored
-    b.act.set_torque(3.0)
-    b.act.write()
+    b.port.send(0x200 + IO, bytes.fromhex("018808"))  # enable + 1 N m, as the controller would send it
     b.settle()
-    assert b.sim.io.analog_out_code == 0
+    assert b.sim.io.digital_out == 0 and b.sim.io.analog_out_code == 0
+    # The module's next heartbeat says pre-operational: the driver reports it and refuses to write.
+    for _ in range(100):  # SYNCs move lockstep time on to the module's next heartbeat
+        if kinds(b.events, "state"):
+            break
+        b.port.send(0x080, b"")
+        b.port.wait_until(lambda: kinds(b.events, "state"), 0.01 * wire.slack)
+    assert kinds(b.events, "state")
+    assert "left NMT operational" in kinds(b.events, "state")[0].message
+    with pytest.raises(DeviceError, match="before configure"):
+        b.act.write()
 
 
 def test_io_module_heartbeat_loss_is_reported(wire):

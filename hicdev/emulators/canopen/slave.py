@@ -283,23 +283,42 @@ class CanopenSlave(SyncedNode):
         return setter
 
     # ------------------------------------------------------------------ cycle
+    # The three below run every cycle: the engine's loops are inlined (PdoEngine.latch and
+    # publish_sync are the same loops, for callers off the hot path).
     def sync_latch(self) -> None:
         if not self._powered:
             return
-        self.pdo.latch()
+        for rp in self.pdo.rpdos:
+            if rp.pending is not None:
+                data, rp.pending = rp.pending, None
+                for setter, value in zip(rp.setters, rp.unpack(data)):
+                    setter(value)
         self._on_sync()
 
     def sync_publish(self) -> None:
         if not self._powered or self._nmt != NMT_OPERATIONAL:
             return
-        self.pdo.publish_sync()
+        send = self.send
+        for tp in self.pdo.sync_tpdos:
+            if tp.every == 0:  # acyclic synchronous: on change
+                data = tp.pack(*tp.values(self))
+                if data != tp.last:
+                    tp.last = data
+                    send(tp.cob, data)
+                continue
+            tp.count += 1
+            if tp.count >= tp.every:
+                tp.count = 0
+                send(tp.cob, tp.pack(*tp.values(self)))
 
     def tick(self, now: float) -> None:
         self._now = now
         if not self._powered:
             return
-        self.sdo.tick(now)
-        if self.consumer.expired(now):
+        if self.sdo.xfer is not None:
+            self.sdo.tick(now)
+        consumer = self.consumer
+        if consumer.last is not None and consumer.expired(now):
             self._consumer_timeout()
         if now >= self._next_hb:
             self.send(0x700 + self.node_id, bytes((self._nmt,)))
