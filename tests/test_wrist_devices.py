@@ -34,8 +34,12 @@ COUNT = 2 * math.pi / 20000  # rad per count
 class Bench:
     """One emulated handle served on the wire, the controller's port, both drivers and the actuator."""
 
-    def __init__(self, wire, power: bool = True, master_timeout_ms: int = 50, heartbeat_ms: int = 20,
+    def __init__(self, wire, power: bool = True, master_timeout_ms: int | None = None, heartbeat_ms: int = 20,
                  sensor_noise: float | None = None):
+        # On a thread the module watches the wall clock: a stall of this loaded test process longer
+        # than the timeout is a silent controller to it. Lockstep time stalls with the test.
+        if master_timeout_ms is None:
+            master_timeout_ms = 50 if wire.lockstep else int(500 * wire.slack)
         self.wire = wire
         self.sim = WristHandleSim(IO, ENC, seed=3, sensor_noise=sensor_noise)
         wire.serve(self.sim)
@@ -44,7 +48,7 @@ class Bench:
         self.got: list[tuple[int, str]] = []
         self.port.taps.append(lambda t, arb, data, rx: (self.got if rx else self.sent).append((arb, data.hex())))
         self.events = []
-        timeout = 0.5 * wire.slack
+        timeout = (0.5 if wire.lockstep else 2.0) * wire.slack  # a thread on a loaded machine may lag
         self.enc = Cia406Encoder(self.port, ENC, "wrist encoder", heartbeat_ms=heartbeat_ms,
                                  events=self.events.append, sdo_timeout=timeout)
         self.io = Cia401IoModule(self.port, IO, "wrist io", heartbeat_ms=heartbeat_ms, master_node_id=MASTER,
@@ -258,7 +262,7 @@ def test_io_bring_up_maps_the_pdos_and_sets_the_error_reaction(wire):
     assert [sdo.read(0x1600, k) for k in range(sdo.read(0x1600, 0) + 1)] == [2, 0x62000108, 0x64110110]
     assert [sdo.read(0x1A00, k) for k in range(sdo.read(0x1A00, 0) + 1)] == [2, 0x60000108, 0x64010110]
     assert sdo.read(0x1400, 2) == 255 and sdo.read(0x1800, 2) == 1
-    assert sdo.read(0x1016, 1) == (MASTER << 16) | 50
+    assert sdo.read(0x1016, 1) == (MASTER << 16) | b.io.master_timeout_ms
     assert (sdo.read(0x6206, 1), sdo.read(0x6207, 1), sdo.read(0x6443, 1), sdo.read(0x6444, 1)) == (1, 0, 1, 0)
     assert sdo.read(0x1029, 1) == 0
     assert sdo.read(0x1000) & 0xFFFF == 401
@@ -324,7 +328,8 @@ def test_amplifier_fault_line_is_reported_and_refuses_enable(wire):
 
 
 def test_io_module_turns_its_outputs_off_by_itself_when_the_controller_goes_silent(wire):
-    b = Bench(wire, master_timeout_ms=50)
+    timeout_ms = 50 if wire.lockstep else 200
+    b = Bench(wire, master_timeout_ms=timeout_ms)
     b.up()
     b.act.enable()
     b.act.set_torque(2.0)
@@ -358,7 +363,7 @@ def test_io_module_turns_its_outputs_off_by_itself_when_the_controller_goes_sile
     # Off within the consumer time: in lockstep to the cycle (plus the heartbeat period of 10 ms the
     # last beat may predate the loss); on a thread, plus the host's 5 ms tick and a shared machine's jitter.
     slack = 0.011 if wire.lockstep else 0.011 + 0.1 * wire.slack
-    assert 0.050 - 0.011 <= silent <= 0.050 + slack
+    assert timeout_ms * 1e-3 - 0.011 <= silent <= timeout_ms * 1e-3 + slack
     b.port.wait_until(lambda: emcys, 1.0 * wire.slack)
     assert emcys[0] == "3081110000000000"  # EMCY 0x8130 heartbeat error, register 0x11
     assert b.sim.io.nmt_state == 0x7F          # 0x1029 = 0: pre-operational, RPDOs ignored
