@@ -156,30 +156,6 @@ class PdoEngine:
             tp.next_event = now + tp.event_ms * 1e-3 if tp.event_ms else math.inf
 
     # ------------------------------------------------------------------ cycle
-    def latch(self) -> None:
-        """SYNC: apply the synchronous RPDOs received since the last one."""
-        for rp in self.rpdos:
-            if rp.pending is not None:
-                data, rp.pending = rp.pending, None
-                for setter, value in zip(rp.setters, rp.unpack(data)):
-                    setter(value)
-
-    def publish_sync(self) -> None:
-        """SYNC: send the synchronous TPDOs due at this one."""
-        node = self.node
-        send = node.send
-        for tp in self.sync_tpdos:
-            if tp.every == 0:  # acyclic synchronous: on change
-                data = tp.pack(*tp.values(node))
-                if data != tp.last:
-                    tp.last = data
-                    send(tp.cob, data)
-                continue
-            tp.count += 1
-            if tp.count >= tp.every:
-                tp.count = 0
-                send(tp.cob, tp.pack(*tp.values(node)))
-
     def publish_events(self, now: float) -> None:
         """Send the event-driven TPDOs whose event timer has run out."""
         node = self.node

@@ -283,8 +283,8 @@ class CanopenSlave(SyncedNode):
         return setter
 
     # ------------------------------------------------------------------ cycle
-    # The three below run every cycle: the engine's loops are inlined (PdoEngine.latch and
-    # publish_sync are the same loops, for callers off the hot path).
+    # The three below run every cycle: the PDO loops over the engine's lists are here, not behind
+    # another call.
     def sync_latch(self) -> None:
         if not self._powered:
             return
