@@ -3,10 +3,16 @@
     tau_1 = k_VC (theta_2 - theta_1),   tau_2 = k_VC (theta_1 - theta_2)
 
 each clipped to the rig's torque limit; uncoupled (solo trials) both are 0.
-Only the spring of eq. 5.15: rendered through a 1 kHz loop with a one-cycle
-delay it adds negative damping of about k_VC x delay per handle (see the
-report of issue 10 and bench numbers to come), which a stiffer spring or a
-lightly damped hand does not outweigh; a damper for that belongs here.
+
+Only the spring of eq. 5.15, not yet stable at twice the thesis's stiffness
+on the emulated rig: rendered through a 1 kHz loop (angle read at SYNC,
+torque applied over the next period) it adds negative damping of roughly
+k_VC x delay, which passive hands of 0.02 Nm s/rad (assumed) do not outweigh
+at 34.4 Nm/rad. ``bench/bench_coupling_stability.py`` (hand 1 pushes 1 Nm for
+2 s, 20 s, torque limit 5 Nm) printed max |theta_1 - theta_2| per 2 s window:
+at 17.2 Nm/rad 5.4e-2 ... 3.5e-4 rad (decays to a one-count limit cycle), at
+34.4 Nm/rad 5.6e-2, 9.8e-2, 2.1e-1, then 2.2e-1 rad (grows to a limit cycle
+at the torque limit). A damper (or a delay-compensated spring) belongs here.
 """
 
 from __future__ import annotations
