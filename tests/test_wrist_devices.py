@@ -15,6 +15,7 @@ import time
 import canopen
 import numpy as np
 import pytest
+from conftest import Wire
 
 from hicdev.devices import DeviceError, WristActuator, WristEncoder
 from hicdev.drivers import cia401 as io_driver
@@ -415,3 +416,35 @@ def test_passive_wrist_pushes_the_handle_to_its_static_deflection_and_the_sensor
     # The sensor carries the hand's torque: push minus the wrist spring, near zero at rest.
     assert b.act.measured_torque == pytest.approx(b.sim.handle.hand_torque, abs=5 * 0.01 + 11.29 / 32767)
     assert hand.ground_truth()["stiffness"] == 2.0
+
+
+def test_find_refuses_a_node_of_another_profile(wire):
+    b = Bench(wire)
+    wrong = Cia406Encoder(b.port, IO, "encoder at the I/O module's id", sdo_timeout=b.enc.sdo.timeout)
+    with pytest.raises(DeviceError, match=r"device type 0x000F0191, not a CiA 406 encoder \(profile 401\)"):
+        wrong.find(2.0 * wire.slack)
+
+
+def test_error_behaviour_stopped_puts_the_module_in_nmt_stopped():
+    wire = Wire("lockstep")  # lockstep time: the controller keeps sending SYNC while its heartbeat stops
+    b = Bench(wire)
+    b.up()
+    b.sdo_io.write(0x1029, 1, 2)  # CiA 301: communication error -> stopped
+    b.cycle(5)
+    b.heartbeats = False
+    for _ in range(100):
+        b.port.send(0x080, b"")
+        b.port.poll(0.0)
+    assert b.sim.io.nmt_state == 0x04 and b.sim.io.digital_out == 0
+    wire.close()
+
+
+def test_virtual_coupling_clips_and_solo_is_uncoupled():
+    from hicdev.controllers.virtual_coupling import VirtualCoupling
+
+    vc = VirtualCoupling(17.2, torque_limit=5.0)
+    assert vc.torques(0.0, 0.1) == pytest.approx((1.72, -1.72))
+    assert vc.torques(0.0, 1.0) == (5.0, -5.0)
+    assert VirtualCoupling(17.2, 5.0, coupled=False).torques(0.0, 1.0) == (0.0, 0.0)
+    with pytest.raises(ValueError, match="stiffness"):
+        VirtualCoupling(float("nan"), 5.0)
