@@ -427,16 +427,18 @@ def test_find_refuses_a_node_of_another_profile(wire):
 
 def test_error_behaviour_stopped_puts_the_module_in_nmt_stopped():
     wire = Wire("lockstep")  # lockstep time: the controller keeps sending SYNC while its heartbeat stops
-    b = Bench(wire)
-    b.up()
-    b.sdo_io.write(0x1029, 1, 2)  # CiA 301: communication error -> stopped
-    b.cycle(5)
-    b.heartbeats = False
-    for _ in range(100):
-        b.port.send(0x080, b"")
-        b.port.poll(0.0)
-    assert b.sim.io.nmt_state == 0x04 and b.sim.io.digital_out == 0
-    wire.close()
+    try:
+        b = Bench(wire)
+        b.up()
+        b.sdo_io.write(0x1029, 1, 2)  # CiA 301: communication error -> stopped
+        b.cycle(5)
+        b.heartbeats = False
+        for _ in range(100):
+            b.port.send(0x080, b"")
+            b.port.poll(0.0)
+        assert b.sim.io.nmt_state == 0x04 and b.sim.io.digital_out == 0
+    finally:
+        wire.close()
 
 
 def test_virtual_coupling_clips_and_solo_is_uncoupled():
@@ -448,3 +450,28 @@ def test_virtual_coupling_clips_and_solo_is_uncoupled():
     assert VirtualCoupling(17.2, 5.0, coupled=False).torques(0.0, 1.0) == (0.0, 0.0)
     with pytest.raises(ValueError, match="stiffness"):
         VirtualCoupling(float("nan"), 5.0)
+
+
+def test_error_mode_and_values_choose_which_outputs_change_and_to_what():
+    wire = Wire("lockstep")
+    try:
+        b = Bench(wire)
+        b.io.close()
+        io = Cia401IoModule(b.port, IO, "io with other error values", heartbeat_ms=20, master_node_id=MASTER,
+                            master_timeout_ms=50, error_mask=0x05, error_value=0x04, analog_error_code=-1000)
+        io.find(2.0)
+        io.configure()
+        io.set_outputs(0x03, 1234)  # bits 0 and 1 on
+        io.write()
+        for n in range(100):  # SYNCs move time; the controller's heartbeat only for the first 10 ms
+            if n < 10:
+                b.beat()
+            b.port.send(0x080, b"")
+            b.port.poll(0.0)
+            if n == 5:
+                assert (b.sim.io.digital_out, b.sim.io.analog_out_code) == (0x03, 1234)
+        # 0x6206 = 0x05: bits 0 and 2 take 0x6207 = 0x04 (bit 0 off, bit 2 on); bit 1 keeps its value.
+        assert b.sim.io.digital_out == 0x06
+        assert b.sim.io.analog_out_code == -1000  # 0x6443 = 1: the value of 0x6444
+    finally:
+        wire.close()
