@@ -71,6 +71,7 @@ class Bench:
 
     def beat(self) -> None:
         self.port.send(0x700 + MASTER, b"\x05")  # the controller's heartbeat, operational
+        self.last_beat = self.port.now()
 
     def cycle(self, n: int = 1) -> None:
         """n control cycles: SYNC, both TPDOs, read, write; the controller's heartbeat every 10 ms.
@@ -341,7 +342,6 @@ def test_io_module_turns_its_outputs_off_by_itself_when_the_controller_goes_sile
     assert b.sim.io.digital_out == 0x01 and b.sim.io.analog_out_code != 0
     emcys = []
     b.port.subscribe(0x080 + IO, lambda m: emcys.append(bytes(m.data).hex()))
-    last_beat = b.port.now()
     if wire.lockstep:
         # The controller's heartbeat thread dies; SYNC still comes (the only clock in lockstep).
         b.heartbeats = False
@@ -356,18 +356,18 @@ def test_io_module_turns_its_outputs_off_by_itself_when_the_controller_goes_sile
             if off_at is not None and b.port.now() > off_at + 0.01:
                 break
         assert off_at is not None
-        silent = off_at - last_beat
+        silent = off_at - b.last_beat
     else:
         # The controller dies: no SYNC, no heartbeat; the module's clock runs on.
         t0 = time.monotonic()
         while b.sim.io.digital_out != 0 and time.monotonic() - t0 < 2.0 * wire.slack:
             time.sleep(0.001)
-        silent = time.monotonic() - t0
+        silent = time.monotonic() - b.last_beat  # the port's clock is the wall clock here
         assert b.sim.io.digital_out == 0 and b.sim.io.analog_out_code == 0
-    # Off within the consumer time: in lockstep to the cycle (plus the heartbeat period of 10 ms the
-    # last beat may predate the loss); on a thread, plus the host's 5 ms tick and a shared machine's jitter.
-    slack = 0.011 if wire.lockstep else 0.011 + 0.1 * wire.slack
-    assert timeout_ms * 1e-3 - 0.011 <= silent <= timeout_ms * 1e-3 + slack
+    # Off within the consumer time after the last heartbeat: in lockstep to the cycle; on a thread, plus
+    # the host's 5 ms tick and a shared machine's jitter. Never before the consumer time.
+    slack = 0.002 if wire.lockstep else 0.011 + 0.1 * wire.slack
+    assert timeout_ms * 1e-3 <= silent <= timeout_ms * 1e-3 + slack
     b.port.wait_until(lambda: emcys, 1.0 * wire.slack)
     assert emcys[0] == "3081110000000000"  # EMCY 0x8130 heartbeat error, register 0x11
     assert b.sim.io.nmt_state == 0x7F          # 0x1029 = 0: pre-operational, RPDOs ignored
