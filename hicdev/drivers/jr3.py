@@ -95,6 +95,8 @@ class Jr3Sensor:
         self.sync_period_s = float(sync_period_s)   # the nominal SYNC period (frames firmware, no SYNC seen)
         self._t_sample = id_map.sample_period_s
         self._counts_samples = id_map.counter == "samples"
+        # The largest counter step of one frame that needs no check: 1.5 nominal periods of samples.
+        self._one_frame = int(1.5 * self.sync_period_s / self._t_sample) if self._counts_samples else 1
         self.full_scales: tuple[int, ...] | None = None
         self._k = (0.0,) * 6  # N or N m per count, set from the full scales
         self._ack_id = id_map.ack + node_id
@@ -113,7 +115,8 @@ class Jr3Sensor:
         self._f_raw = self._m_raw = (0, 0, 0, 0)
         self._f_new = self._m_new = False
         self._last_counter: int | None = None
-        self._last_sync = (0, 0.0)      # (port SYNC count, its time) when the last forces frame came
+        self._last_sync_count = 0       # the port's SYNC count and time when the last forces frame came
+        self._last_sync_time = 0.0
         self._stale_frames = 0          # frames in a row whose sample counter did not advance
         self._stalled = False
         self._async_period: float | None = None
@@ -322,13 +325,17 @@ class Jr3Sensor:
         counter = raw[3]
         last = self._last_counter
         port = self.port
-        sync = (port.sync_count, port.last_sync_time)
         if last is not None:
-            self._check_counter(last, counter, sync)
+            d = (counter - last) & 0xFFFF
+            if 0 < d <= self._one_frame and not self._stale_frames:
+                self._stream_samples += d  # the usual frame: at most 1.5 periods of samples, no check needed
+            else:
+                self._check_counter(last, counter, d, port.sync_count, port.last_sync_time)
         elif self._counts_samples:
             self._stream_samples = counter  # samples the board took since its sensor thread started
         self._last_counter = counter
-        self._last_sync = sync
+        self._last_sync_count = port.sync_count
+        self._last_sync_time = port.last_sync_time
         self._stream_frames += 1
         self._f_raw = raw
         self._f_new = True
@@ -434,9 +441,8 @@ class Jr3Sensor:
         if self.events is not None:
             self.events(DeviceEvent(self.name, kind, message, self.port.now(), data, critical))
 
-    def _check_counter(self, last: int, counter: int, sync: tuple[int, float]) -> None:
-        """Frames missing since the last forces frame, judged from the counter and the SYNC times."""
-        d = (counter - last) & 0xFFFF
+    def _check_counter(self, last: int, counter: int, d: int, sync_count: int, sync_time: float) -> None:
+        """Frames missing since the last forces frame (``d`` samples or frames ago), from the SYNC times."""
         if d >= 0x8000:  # a counter that went back: duplicate frame or restarted board
             self._emit("frame_gap", f"{self.name}: frame counter went back from {last} to {counter}", False,
                        {"last": last, "counter": counter, "missing": 0})
@@ -453,8 +459,8 @@ class Jr3Sensor:
             if self._async_period is not None:
                 interval = self._async_period
             else:
-                syncs = sync[0] - self._last_sync[0]
-                elapsed = sync[1] - self._last_sync[1]
+                syncs = sync_count - self._last_sync_count
+                elapsed = sync_time - self._last_sync_time
                 interval = elapsed / syncs if syncs > 0 and elapsed > 0 else self.sync_period_s
             missing = round(d * self._t_sample / interval) - 1 if interval > 0 else 0
         if missing <= 0:
