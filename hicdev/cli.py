@@ -315,5 +315,10 @@ def analyze_impedance(static_rec: str, dynamic_rec: str, report_dir: str | None,
         click.echo(f"plots: {report_dir}/jerk_esd.png, {report_dir}/endpoint_ellipses.png", err=True)
 
 
+from hicdev.study.cli import study as _study  # noqa: E402  (hicdev study: docs/studies.md)
+
+main.add_command(_study)
+
+
 if __name__ == "__main__":
     main()

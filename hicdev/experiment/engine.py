@@ -392,12 +392,15 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
                  seed: int | None = None, out: str | Path | None = None, resume: str | Path | None = None,
                  command: str = "", progress: Progress | None = None, fifo_priority: int = 0,
                  stop_after_safety: float = 0.1, max_trials: int | None = None,
-                 participant=None) -> ProtocolRun:
+                 participant=None, metadata: dict | None = None,
+                 background_recorder: bool = True) -> ProtocolRun:
     """Run a protocol (or the rest of a session) on the rig of ``cfg``; returns when it ends.
 
     Everything that can be refused is refused before the session is built.
     ``max_trials`` stops after that many trials of this part (tests, dry runs); ``participant``
     replaces the emulated rig's participant of the rig file (a Participant model).
+    ``metadata`` adds records to the recording's metadata (a study's task and grid point);
+    ``background_recorder = False`` records in this process (the file is the same bytes).
     """
     if not isinstance(proto, ProtocolFile):
         proto = load_protocol(proto)
@@ -410,10 +413,10 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
     if progress is not None:
         progress.done = first - 1  # trials of the session completed in earlier parts
     md = {PROTOCOL_METADATA: protocol_metadata(proto, plan, seed, part, session_id, first, previous, origin,
-                                                 cfg)}
+                                                 cfg), **(metadata or {})}
     sess = Session(cfg, lockstep=lockstep, seed=seeds.emulator_seed(seed, part), out=out,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority, extra_metadata=md,
-                   participant=participant)
+                   participant=participant, background_recorder=background_recorder)
     app = None
     w0 = time.perf_counter()
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.

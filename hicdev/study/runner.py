@@ -1,0 +1,183 @@
+"""A study on Dask: one task per (grid point, seed), locally or on a cluster by address.
+
+:func:`run_study` skips the tasks whose ``result.json`` is done with the same key
+(resume), connects before anything is submitted (a scheduler that does not answer
+is a one-line error), submits the rest, shows done / running / failed, and
+returns every task's record in study order; a failed task does not stop the others.
+The study folder must be one the client and every worker see at the same path.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TextIO
+
+from hicdev.config import ConfigError
+
+from .spec import Study, TaskSpec
+from .task import TOPIC, read_result, run_task
+
+CONNECT_TIMEOUT_S = 10.0
+
+
+def default_workers() -> int:
+    """One worker process per core this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def task_dir(out: Path, spec: TaskSpec) -> Path:
+    return out / "tasks" / spec.point.id / f"seed{spec.seed}"
+
+
+@contextmanager
+def dask_client(workers: int | None = None, scheduler: str | None = None):
+    """A Client of an existing scheduler (by address) or of a LocalCluster of ``workers`` processes."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    logging.getLogger("distributed").setLevel(logging.ERROR)  # our own progress line says what happens
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ConfigError(f"--scheduler: {scheduler}: no Dask scheduler answered within "
+                              f"{CONNECT_TIMEOUT_S:.0f} s ({type(exc).__name__}: {exc})".replace("\n", " ")) from None
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    n = workers or default_workers()
+    # one thread per worker: a lockstep session is one Python thread, the GIL allows no more
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                      host="127.0.0.1") as cluster, Client(cluster) as client:
+        yield client
+
+
+class Progress:
+    """done / running / failed on one line (rewritten on a terminal, one line per change otherwise)."""
+
+    def __init__(self, name: str, total: int, skipped: int, stream: TextIO | None):
+        self.name, self.total, self.skipped, self.stream = name, total, skipped, stream
+        self.done = self.failed = 0
+        self.running: set[str] = set()
+        self.t0 = time.perf_counter()
+        self.lock = threading.Lock()
+        self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
+        self.last = ""
+
+    def event(self, msg) -> None:
+        _, data = msg if isinstance(msg, tuple) else (None, msg)
+        if isinstance(data, dict) and data.get("study") == self.name and data.get("state") == "running":
+            with self.lock:
+                self.running.add(data["task"])
+                self.show()
+
+    def finished(self, task_id: str, ok: bool) -> None:
+        with self.lock:
+            self.running.discard(task_id)
+            if ok:
+                self.done += 1
+            else:
+                self.failed += 1
+            self.show()
+
+    def line(self) -> str:
+        waiting = self.total - self.done - self.failed - len(self.running)
+        return (f"study {self.name}: {self.done + self.skipped}/{self.total + self.skipped} done "
+                f"({self.skipped} from before), {len(self.running)} running, {self.failed} failed, "
+                f"{waiting} waiting [{time.perf_counter() - self.t0:.0f} s]")
+
+    def show(self) -> None:
+        if self.stream is None:
+            return
+        text = self.line()
+        if self.tty:
+            self.stream.write("\r" + text.ljust(len(self.last)))
+        elif text.split(" [")[0] != self.last.split(" [")[0]:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+        self.last = text
+
+    def close(self) -> None:
+        if self.stream is not None and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+@dataclass
+class StudyRun:
+    records: list[dict]         # every task, in study order
+    ran: int                    # tasks run now
+    skipped: int                # finished before (resume)
+    wall_s: float               # from the first submission to the last result
+
+
+def finished_before(study: Study, out: Path) -> dict[str, dict]:
+    """Tasks whose folder holds a done result with the task's key: a re-run skips them."""
+    done = {}
+    for spec in study.tasks:
+        rec = read_result(task_dir(out, spec))
+        if rec is not None and rec.get("status") == "done" and rec.get("key") == spec.key:
+            done[spec.id] = rec
+    return done
+
+
+def run_study(study: Study, out: str | Path, *, workers: int | None = None, scheduler: str | None = None,
+              stream: TextIO | None = sys.stderr) -> StudyRun:
+    from distributed import as_completed
+
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    before = finished_before(study, out)
+    todo = [s for s in study.tasks if s.id not in before]
+    records: dict[str, dict] = dict(before)
+    progress = Progress(study.name, len(todo), len(before), stream)
+    wall = 0.0
+    if todo:
+        with dask_client(workers, scheduler or study.file.study.scheduler) as client:
+            client.subscribe_topic(TOPIC, progress.event)
+            run_id = uuid.uuid4().hex[:8]
+            progress.show()
+            w0 = time.perf_counter()
+            futures = {client.submit(run_task, spec, str(task_dir(out, spec)), key=f"{study.name}:{spec.id}:{run_id}",
+                                     pure=False, retries=0): spec for spec in todo}
+            try:
+                for fut in as_completed(futures):
+                    spec = futures[fut]
+                    if fut.status == "finished":
+                        records[spec.id] = fut.result()
+                        progress.finished(spec.id, True)
+                    else:
+                        records[spec.id] = _failure(spec, out, fut.exception())
+                        progress.finished(spec.id, False)
+            finally:
+                wall = time.perf_counter() - w0
+                client.unsubscribe_topic(TOPIC)
+                progress.close()
+    else:
+        progress.show()
+        progress.close()
+    return StudyRun([records[s.id] for s in study.tasks], len(todo), len(before), wall)
+
+
+def _failure(spec: TaskSpec, out: Path, exc: BaseException | None) -> dict:
+    """The failed task's record: the one it wrote, or (a worker that died) one made here."""
+    rec = read_result(task_dir(out, spec))
+    if rec is not None and rec.get("status") == "failed" and rec.get("key") == spec.key:
+        return rec
+    log = task_dir(out, spec) / "log.txt"
+    return {"id": spec.id, "point": spec.point.label or spec.point.id, "seed": spec.seed,
+            "params": spec.point.params, "status": "failed", "key": spec.key, "result": None,
+            "error": f"{type(exc).__name__}: {exc}", "log": str(log), "wall_s": {}}
