@@ -102,7 +102,7 @@ def write_plots(study, obj: dict, out: str | Path) -> list[str]:
             er = [_get(a["sd"], "nrmse_percent", m, k) for a in agg]
             mu = [np.nan if v is None else v for v in mu]
             er = [0.0 if v is None else v for v in er]
-            ax.errorbar(x + (j - 0.5) * 0.15, mu, yerr=er, fmt="o-", capsize=3, label=m)
+            ax.errorbar(x + (j - 0.5) * 0.15, mu, yerr=er, fmt="o", capsize=3, label=m)
         ax.set_title(f"NRMSE {k} [%]")
         ax.set_xticks(x, labels, rotation=45, ha="right", fontsize=7)
         ax.grid(alpha=0.3)

@@ -60,7 +60,7 @@ def dask_client(workers: int | None = None, scheduler: str | None = None):
         return
     n = workers or default_workers()
     # one thread per worker: a lockstep session is one Python thread, the GIL allows no more
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                       host="127.0.0.1") as cluster, Client(cluster) as client:
         yield client
 
@@ -130,7 +130,8 @@ def finished_before(study: Study, out: Path) -> dict[str, dict]:
     for spec in study.tasks:
         rec = read_result(task_dir(out, spec))
         if rec is not None and rec.get("status") == "done" and rec.get("key") == spec.key:
-            done[spec.id] = rec
+            # a folder copied from another study with the same key is this task's result
+            done[spec.id] = {**rec, "id": spec.id, "point": spec.point.label or spec.point.id}
     return done
 
 
@@ -141,7 +142,8 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     before = finished_before(study, out)
-    todo = [s for s in study.tasks if s.id not in before]
+    # seed-major: a study stopped early has the first seeds of every grid point, not all of the first point
+    todo = sorted((s for s in study.tasks if s.id not in before), key=lambda s: s.point.seeds.index(s.seed))
     records: dict[str, dict] = dict(before)
     progress = Progress(study.name, len(todo), len(before), stream)
     wall = 0.0
@@ -152,7 +154,7 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
             progress.show()
             w0 = time.perf_counter()
             futures = {client.submit(run_task, spec, str(task_dir(out, spec)), key=f"{study.name}:{spec.id}:{run_id}",
-                                     pure=False, retries=0): spec for spec in todo}
+                                     pure=False, retries=0, priority=-i): spec for i, spec in enumerate(todo)}
             try:
                 for fut in as_completed(futures):
                     spec = futures[fut]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import resource
 import socket
 import time
 import traceback
@@ -53,7 +54,8 @@ def _announce(spec: TaskSpec, state: str) -> None:
 
 def _record(spec: TaskSpec, status: str, **extra) -> dict:
     return {"id": spec.id, "point": spec.point.label or spec.point.id, "seed": spec.seed,
-            "params": spec.point.params, "status": status, "key": spec.key, **extra}
+            "params": spec.point.params, "status": status, "key": spec.key,
+            "worker": f"{socket.gethostname()}:{os.getpid()}", **extra}
 
 
 def run_task(spec: TaskSpec, task_dir: str) -> dict:
@@ -108,6 +110,8 @@ def run_task(spec: TaskSpec, task_dir: str) -> dict:
         log.removeHandler(handler)
         handler.close()
     rec = _record(spec, "done", result=result, wall_s=walls, started=started, finished=time.time(),
-                  recordings={k: str(v) for k, v in recordings.items()})
+                  recordings={k: str(v) for k, v in recordings.items()},
+                  bytes_written=sum(p.stat().st_size for p in recordings.values()),
+                  worker_peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     write_json(d / RESULT, rec)
     return rec
