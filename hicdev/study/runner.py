@@ -153,17 +153,35 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
             run_id = uuid.uuid4().hex[:8]
             progress.show()
             w0 = time.perf_counter()
-            futures = {client.submit(run_task, spec, str(task_dir(out, spec)), key=f"{study.name}:{spec.id}:{run_id}",
-                                     pure=False, retries=0, priority=-i): spec for i, spec in enumerate(todo)}
+            queue = list(todo)
+            futures: dict = {}
+            done_futures = as_completed()
+
+            def submit_next() -> None:
+                spec = queue.pop(0)
+                fut = client.submit(run_task, spec, str(task_dir(out, spec)), pure=False, retries=0,
+                                    key=f"{study.name}:{spec.id}:{run_id}")
+                futures[fut] = spec
+                done_futures.add(fut)
+
             try:
-                for fut in as_completed(futures):
-                    spec = futures[fut]
+                # As many tasks in flight as the cluster has threads, the next one when one ends: each
+                # idle worker takes the next task in study order (Dask's own placement of many
+                # independent tasks sent at once left a worker idle with 8 queued on the other).
+                client.wait_for_workers(1)
+                while queue and len(futures) < _threads(client):
+                    submit_next()
+                for fut in done_futures:
+                    spec = futures.pop(fut)
                     if fut.status == "finished":
                         records[spec.id] = fut.result()
                         progress.finished(spec.id, True)
                     else:
                         records[spec.id] = _failure(spec, out, fut.exception())
                         progress.finished(spec.id, False)
+                    fut.release()
+                    while queue and len(futures) < _threads(client):
+                        submit_next()
             finally:
                 wall = time.perf_counter() - w0
                 client.unsubscribe_topic(TOPIC)
@@ -172,6 +190,11 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
         progress.show()
         progress.close()
     return StudyRun([records[s.id] for s in study.tasks], len(todo), len(before), wall)
+
+
+def _threads(client) -> int:
+    """Worker threads of the cluster now (a cluster may grow while the study runs)."""
+    return max(1, sum(client.nthreads().values()))
 
 
 def _failure(spec: TaskSpec, out: Path, exc: BaseException | None) -> dict:
