@@ -299,6 +299,12 @@ def test_a_cluster_started_by_dask_scheduler_and_dask_worker_gives_the_local_res
     for t, r in zip(remote["tasks"], local_done):
         assert t["status"] == "done" and t["result"] == json.loads(json.dumps(r["result"]))
     assert (tmp_path / "remote-out" / "tasks" / "baseline" / "seed3" / "dynamic.mcap").exists()
+    # the HTML report of the study folder, afterwards
+    res = CliRunner().invoke(main, ["study", "--report", str(tmp_path / "remote-out")])
+    assert res.exit_code == 0, res.output
+    page = (tmp_path / "remote-out" / "report.html").read_text()
+    assert "<h1>Study tiny</h1>" in page and "NRMSE [%] (Table 4.1)" in page and 'src="nrmse.png"' in page
+    assert (tmp_path / "remote-out" / "nrmse.png").stat().st_size > 10_000
 
 
 def test_a_study_killed_half_way_finishes_only_the_missing_tasks(tmp_path):

@@ -50,6 +50,8 @@ def study(study_file: str | None, workers: int | None, scheduler: str | None, ou
             raise click.ClickException(str(exc)) from None
         click.echo(f"report: {write_html(st, obj, records, d)}", err=True)
         return
+    if workers is not None and scheduler is not None:
+        raise click.UsageError("--workers is for the local cluster; a cluster at --scheduler has its own workers")
     try:
         st = load_study(study_file)
         out = Path(out_dir or f"study-{st.name}")
