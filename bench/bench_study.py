@@ -67,8 +67,10 @@ def measure(study, workers: int, out: Path) -> dict:
     for r in recs:
         by_worker.setdefault(r["worker"], []).append((r["started"], r["finished"]))
     gaps = [b[0] - a[1] for spans in by_worker.values() for a, b in zip(sorted(spans), sorted(spans)[1:])]
+    cpu = sum(r["cpu_s"] for r in recs)
     return {"workers": workers, "wall": run.wall_s, "startup": total - run.wall_s, "load": load,
-            "task_mean": sum(body) / len(body), "task_sum": sum(body), "gaps": gaps, "n": len(recs)}
+            "load_after": os.getloadavg()[0], "task_mean": sum(body) / len(body), "task_sum": sum(body),
+            "cpu_mean": cpu / len(recs), "cores": cpu / run.wall_s, "gaps": gaps, "n": len(recs)}
 
 
 def main() -> int:
@@ -86,8 +88,9 @@ def main() -> int:
         res.append(m)
         gap = sum(m["gaps"]) / len(m["gaps"]) if m["gaps"] else float("nan")
         print(f"RESULT workers={w} wall_s {m['wall']:.1f} (cluster start {m['startup']:.1f} s apart; load average "
-              f"before {m['load']:.2f}); task_mean_s {m['task_mean']:.1f}; gap_between_tasks_s {gap:.3f} "
-              f"({100 * gap / m['task_mean']:.2f} % of a task)", flush=True)
+              f"before {m['load']:.2f}, after {m['load_after']:.2f}); task_mean_s {m['task_mean']:.1f}; "
+              f"task_cpu_s {m['cpu_mean']:.1f}; cores_obtained {m['cores']:.2f} (the tasks' CPU / wall); "
+              f"gap_between_tasks_s {gap:.3f} ({100 * gap / m['task_mean']:.2f} % of a task)", flush=True)
         if w == 1:
             idle = (m["wall"] - m["task_sum"]) / m["n"]
             print(f"RESULT overhead_per_task_s {idle:.3f} ({100 * idle / m['task_mean']:.2f} % of a task; goal "
@@ -98,7 +101,10 @@ def main() -> int:
         if one is not None and m["workers"] > 1:
             s = one["wall"] / m["wall"]
             print(f"RESULT speedup_{m['workers']}_workers {s:.2f}x (goal >= {SPEEDUP_GOAL}x with 2); mean task "
-                  f"{m['task_mean']:.1f} s against {one['task_mean']:.1f} s alone")
+                  f"{m['task_mean']:.1f} s against {one['task_mean']:.1f} s with 1 worker; CPU per task "
+                  f"{m['cpu_mean']:.1f} s against {one['cpu_mean']:.1f} s; the cores the study obtained "
+                  f"{m['cores']:.2f} against {one['cores']:.2f}: the speed-up the machine allowed "
+                  f"{m['cores'] / one['cores'] * one['cpu_mean'] / m['cpu_mean']:.2f}x")
             ok &= m["workers"] != 2 or s >= SPEEDUP_GOAL
         if m["gaps"]:
             ok &= max(m["gaps"]) < OVERHEAD_GOAL * m["task_mean"]

@@ -74,7 +74,7 @@ def run_task(spec: TaskSpec, task_dir: str) -> dict:
     log = logging.getLogger(f"hicdev.study.{spec.study}")
     log.setLevel(logging.INFO)
     log.addHandler(handler)
-    started = time.time()
+    started, cpu0 = time.time(), time.process_time()
     walls: dict[str, float] = {}
     try:
         log.info("task %s of study %s on %s pid %d: seed %d, params %s", spec.id, spec.study, socket.gethostname(),
@@ -110,6 +110,7 @@ def run_task(spec: TaskSpec, task_dir: str) -> dict:
         log.removeHandler(handler)
         handler.close()
     rec = _record(spec, "done", result=result, wall_s=walls, started=started, finished=time.time(),
+                  cpu_s=time.process_time() - cpu0,
                   recordings={k: str(v) for k, v in recordings.items()},
                   bytes_written=sum(p.stat().st_size for p in recordings.values()),
                   worker_peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
