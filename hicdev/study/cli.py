@@ -72,5 +72,9 @@ def study(study_file: str | None, workers: int | None, scheduler: str | None, ou
                f"{out / RESULTS_JSON}, tasks.csv/.parquet, aggregate.csv/.parquet, nrmse.png, nae.png", err=True)
     if report_dir:
         click.echo(f"report: {write_html(st, obj, run.records, report_dir)}", err=True)
+    if run.interrupted:
+        click.echo(f"interrupted: {len(st.tasks) - len(run.records)} of {len(st.tasks)} tasks not finished; the "
+                   f"results are those of the finished ones; run the same command again to finish", err=True)
+        sys.exit(130)
     if failed:
         sys.exit(1)

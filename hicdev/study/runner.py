@@ -118,10 +118,11 @@ class Progress:
 
 @dataclass
 class StudyRun:
-    records: list[dict]         # every task, in study order
+    records: list[dict]         # every task, in study order (only the finished ones if interrupted)
     ran: int                    # tasks run now
     skipped: int                # finished before (resume)
     wall_s: float               # from the first submission to the last result
+    interrupted: bool = False   # Ctrl-C: the tasks not finished are left for the next run
 
 
 def finished_before(study: Study, out: Path) -> dict[str, dict]:
@@ -146,7 +147,7 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
     todo = sorted((s for s in study.tasks if s.id not in before), key=lambda s: s.point.seeds.index(s.seed))
     records: dict[str, dict] = dict(before)
     progress = Progress(study.name, len(todo), len(before), stream)
-    wall = 0.0
+    wall, interrupted = 0.0, False
     if todo:
         with dask_client(workers, scheduler or study.file.study.scheduler) as client:
             client.subscribe_topic(TOPIC, progress.event)
@@ -182,6 +183,9 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
                     fut.release()
                     while queue and len(futures) < _threads(client):
                         submit_next()
+            except KeyboardInterrupt:
+                interrupted = True
+                client.cancel(list(futures))
             finally:
                 wall = time.perf_counter() - w0
                 client.unsubscribe_topic(TOPIC)
@@ -189,7 +193,8 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
     else:
         progress.show()
         progress.close()
-    return StudyRun([records[s.id] for s in study.tasks], len(todo), len(before), wall)
+    ran = sum(1 for s in todo if s.id in records)
+    return StudyRun([records[s.id] for s in study.tasks if s.id in records], ran, len(before), wall, interrupted)
 
 
 def _threads(client) -> int:
