@@ -334,3 +334,24 @@ def test_a_study_killed_half_way_finishes_only_the_missing_tasks(tmp_path):
         assert (p / "result.json").stat().st_mtime_ns == stamp  # not run again
     again = run_study(st, out, workers=1, stream=None)
     assert again.ran == 0 and again.skipped == 3 and again.records == run.records
+
+
+def test_ctrl_c_writes_the_results_of_the_finished_tasks(tmp_path):
+    path = write_study(tmp_path, HEAD.replace("[3, 4]", "[3, 4, 5]"))
+    out = tmp_path / "out"
+    st = load_study(path)
+    dirs = [task_dir(out.resolve(), s) for s in st.tasks]
+    proc = subprocess.Popen([str(VENV_BIN / "hicdev"), "study", str(path), "--workers", "1", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(lambda: any((p / "result.json").exists() for p in dirs), 120 * SLACK, "the first task", [proc])
+        proc.send_signal(signal.SIGINT)
+        err = proc.communicate(timeout=60 * SLACK)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted:" in err and "run the same command again to finish" in err
+    obj = json.loads((out / "results.json").read_text())
+    assert 1 <= len(obj["tasks"]) < 3 and all(t["status"] == "done" for t in obj["tasks"])
+    assert obj["aggregate"][0]["n"] == len(obj["tasks"])
