@@ -76,6 +76,7 @@ class Progress:
         self.lock = threading.Lock()
         self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
         self.last = ""
+        self.wall = 0.0  # from the first submission to the last result
 
     def event(self, msg) -> None:
         _, data = msg if isinstance(msg, tuple) else (None, msg)
@@ -138,8 +139,6 @@ def finished_before(study: Study, out: Path) -> dict[str, dict]:
 
 def run_study(study: Study, out: str | Path, *, workers: int | None = None, scheduler: str | None = None,
               stream: TextIO | None = sys.stderr) -> StudyRun:
-    from distributed import as_completed
-
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     before = finished_before(study, out)
@@ -149,52 +148,66 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
     progress = Progress(study.name, len(todo), len(before), stream)
     wall, interrupted = 0.0, False
     if todo:
-        with dask_client(workers, scheduler or study.file.study.scheduler) as client:
-            client.subscribe_topic(TOPIC, progress.event)
-            run_id = uuid.uuid4().hex[:8]
-            progress.show()
-            w0 = time.perf_counter()
-            queue = list(todo)
-            futures: dict = {}
-            done_futures = as_completed()
-
-            def submit_next() -> None:
-                spec = queue.pop(0)
-                fut = client.submit(run_task, spec, str(task_dir(out, spec)), pure=False, retries=0,
-                                    key=f"{study.name}:{spec.id}:{run_id}")
-                futures[fut] = spec
-                done_futures.add(fut)
-
-            try:
-                # As many tasks in flight as the cluster has threads, the next one when one ends: each
-                # idle worker takes the next task in study order (Dask's own placement of many
-                # independent tasks sent at once left a worker idle with 8 queued on the other).
-                client.wait_for_workers(1)
-                while queue and len(futures) < _threads(client):
-                    submit_next()
-                for fut in done_futures:
-                    spec = futures.pop(fut)
-                    if fut.status == "finished":
-                        records[spec.id] = fut.result()
-                        progress.finished(spec.id, True)
-                    else:
-                        records[spec.id] = _failure(spec, out, fut.exception())
-                        progress.finished(spec.id, False)
-                    fut.release()
-                    while queue and len(futures) < _threads(client):
-                        submit_next()
-            except KeyboardInterrupt:
-                interrupted = True
-                client.cancel(list(futures))
-            finally:
-                wall = time.perf_counter() - w0
-                client.unsubscribe_topic(TOPIC)
-                progress.close()
+        try:
+            interrupted = _run_tasks(study, out, todo, records, progress, workers, scheduler)
+        except KeyboardInterrupt:  # while the cluster starts or closes
+            interrupted = True
+        wall = progress.wall
     else:
         progress.show()
         progress.close()
     ran = sum(1 for s in todo if s.id in records)
     return StudyRun([records[s.id] for s in study.tasks if s.id in records], ran, len(before), wall, interrupted)
+
+
+def _run_tasks(study: Study, out: Path, todo: list[TaskSpec], records: dict, progress: Progress,
+               workers: int | None, scheduler: str | None) -> bool:
+    """Run ``todo`` on Dask, filling ``records``; True if Ctrl-C stopped it."""
+    from distributed import as_completed
+
+    interrupted = False
+    with dask_client(workers, scheduler or study.file.study.scheduler) as client:
+        client.subscribe_topic(TOPIC, progress.event)
+        run_id = uuid.uuid4().hex[:8]
+        progress.show()
+        w0 = time.perf_counter()
+        queue = list(todo)
+        futures: dict = {}
+        done_futures = as_completed()
+
+        def submit_next() -> None:
+            spec = queue.pop(0)
+            fut = client.submit(run_task, spec, str(task_dir(out, spec)), pure=False, retries=0,
+                                key=f"{study.name}:{spec.id}:{run_id}")
+            futures[fut] = spec
+            done_futures.add(fut)
+
+        try:
+            # As many tasks in flight as the cluster has threads, the next one when one ends: each
+            # idle worker takes the next task in study order (Dask's own placement of many
+            # independent tasks sent at once left a worker idle with 8 queued on the other).
+            client.wait_for_workers(1)
+            while queue and len(futures) < _threads(client):
+                submit_next()
+            for fut in done_futures:
+                spec = futures.pop(fut)
+                if fut.status == "finished":
+                    records[spec.id] = fut.result()
+                    progress.finished(spec.id, True)
+                else:
+                    records[spec.id] = _failure(spec, out, fut.exception())
+                    progress.finished(spec.id, False)
+                fut.release()
+                while queue and len(futures) < _threads(client):
+                    submit_next()
+        except KeyboardInterrupt:
+            interrupted = True
+            client.cancel(list(futures))
+        finally:
+            progress.wall = time.perf_counter() - w0
+            client.unsubscribe_topic(TOPIC)
+            progress.close()
+    return interrupted
 
 
 def _threads(client) -> int:
