@@ -579,5 +579,10 @@ def _register_bayesian() -> None:
 _register_bayesian()
 
 
+from hicdev.study.cli import study as _study  # noqa: E402  (hicdev study: docs/studies.md)
+
+main.add_command(_study)
+
+
 if __name__ == "__main__":
     main()
