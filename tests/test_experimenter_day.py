@@ -338,3 +338,4 @@ def test_a_failed_replay_names_the_likely_causes_first(tmp_path):
     causes = lines.index("likely causes, most likely first:")
     assert "the seed: replayed with 2, the recording ran with 1" in lines[causes + 1]
     assert causes < min(i for i, ln in enumerate(lines) if "0x" in ln)
+

@@ -218,3 +218,19 @@ def test_tracking_protocol_in_two_processes_equals_one_process(tmp_path):
     a, b = one.channels["/axes"], two.channels["/axes"]
     for field in a:
         assert np.array_equal(a[field], b[field]), f"/axes {field} differs from the one-process run"
+
+
+def test_cli_says_when_a_recording_is_truncated_and_strict_refuses_it(session, tmp_path):
+    """As analyze impedance does (issue 14): a killed recording is read, and said to be truncated."""
+    from pathlib import Path
+
+    data = Path(session.path).read_bytes()
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.8)])  # what a SIGKILL leaves: no summary, a partial chunk
+    ok = CliRunner().invoke(main, ["analyze", "bayesian", session.path, "--json"])
+    assert ok.exit_code == 0 and "warning" not in ok.output.split("\n")[0]
+    res = CliRunner().invoke(main, ["analyze", "bayesian", str(cut), "--json"])
+    assert res.exit_code == 0, res.output
+    assert "warning:" in res.output and "truncated" in res.output
+    strict = CliRunner().invoke(main, ["analyze", "bayesian", str(cut), "--json", "--strict"])
+    assert strict.exit_code == 1 and "Error:" in strict.output and "truncated" in strict.output

@@ -15,8 +15,9 @@ import click
 @click.option("--repeats", type=click.IntRange(1, 1000), default=100, show_default=True,
               help="random training orders per validation repetition in the experiment analysis")
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the random training orders")
+@click.option("--strict", is_flag=True, help="refuse a truncated recording or an incomplete session")
 def analyze_bayesian(sessions: tuple[str, ...], report_dir: str | None, as_json: bool, repeats: int,
-                     seed: int) -> None:
+                     seed: int, strict: bool) -> None:
     """Chapter 3 on trajectory-following sessions (protocols/trajectory_following*.toml).
 
     Emulated-arm sessions of fewer than 15 repetitions: the simulation study (SMSE and MSLL
@@ -29,8 +30,15 @@ def analyze_bayesian(sessions: tuple[str, ...], report_dir: str | None, as_json:
 
     from .report import analyze, format_text
 
+    def _tell(notes: list[str], strict: bool) -> None:  # as hicdev analyze impedance does
+        for note in notes:
+            click.echo(f"{'Error' if strict else 'warning'}: {note}", err=True)
+        if strict and notes:
+            raise SystemExit(1)
+
     try:
-        res = analyze(sessions, report_dir=report_dir, repeats=repeats, seed=seed)
+        res = analyze(sessions, report_dir=report_dir, repeats=repeats, seed=seed,
+                      tell=lambda notes: _tell(notes, strict))
     except (RecordingError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     if as_json:

@@ -33,9 +33,14 @@ def stiffness_label(s: TrackingSession) -> str:
     return min(ALPHA_K, key=lambda k: abs(np.log(s.alpha_k / ALPHA_K[k])))
 
 
-def analyze(paths, *, report_dir=None, repeats: int = 100, seed: int = 0) -> dict:
-    """All analyses the given sessions allow; returns the JSON object (and writes plots)."""
+def analyze(paths, *, report_dir=None, repeats: int = 100, seed: int = 0, tell=None) -> dict:
+    """All analyses the given sessions allow; returns the JSON object (and writes plots).
+
+    ``tell(notes)`` hears what the sessions' reader must know (truncated files, incomplete sessions).
+    """
     sessions = [read_tracking_session(p) for p in paths]
+    if tell is not None:
+        tell([n for s in sessions for n in s.notes])
     sim: dict[str, TrackingSession] = {}
     exp: list[TrackingSession] = []
     for s in sessions:

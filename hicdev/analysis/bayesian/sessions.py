@@ -25,6 +25,7 @@ import numpy as np
 
 from hicdev.recording import reader as _reader
 from hicdev.recording import schemas as _schemas
+from hicdev.recording.summary import completeness_notes
 
 from ..filters import savgol_filter, savgol_window
 from ..recordings import RecordingError
@@ -53,6 +54,7 @@ class TrackingSession:
     true_d: np.ndarray | None = None  # (N, 2) N s/m, diagonal of the true D_x
     true_k: np.ndarray | None = None  # (N, 2) N/m
     alpha_k: float | None = None
+    notes: tuple[str, ...] = ()       # what the reader must be told: a truncated file, an incomplete session
 
     @property
     def repetitions(self) -> list[int]:
@@ -119,6 +121,7 @@ def read_tracking_session(path: str | Path) -> TrackingSession:
     text = md.get("text", "")
     center = _center(text, origin)
     sess = TrackingSession(str(path), t, x, dx, ddx, u, rep, center)
+    sess.notes = tuple(completeness_notes(str(path), rec.metadata, rec.events, rec.truncated))
     des = rec.channels.get(DESIRED_TOPIC)
     if des is not None and des["t"].size > 1:
         interp = lambda name: np.interp(t, des["t"], des[name])  # noqa: E731
