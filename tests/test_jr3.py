@@ -50,7 +50,7 @@ class Rig:
 
     def cycle(self) -> None:
         """One SYNC; wait for its sample, then read it."""
-        self.port.send(SYNC)
+        self.port.sync()
         assert self.port.wait_until(lambda: self.sensor.sample_pending, self.timeout), "no sample after SYNC"
         self.sensor.read()
 
@@ -65,7 +65,7 @@ class Rig:
 
     def cycle_without_sample(self) -> None:
         """One SYNC whose frames may be missing: a get-state ack (sent after them) is the barrier."""
-        self.port.send(SYNC)
+        self.port.sync()
         self.sensor.ping()
         self.sensor.read()
 
@@ -230,7 +230,7 @@ def test_lost_moments_frame_makes_the_sample_not_fresh(wire):
     rig.cycle_without_sample()
     assert not rig.sensor.fresh
     rig.node.drop_samples(1, frames="forces")  # stale forces of the last sample meet new moments
-    rig.port.send(SYNC)
+    rig.port.sync()
     assert rig.port.wait_until(lambda: rig.sensor.sample_pending, rig.timeout)
     rig.sensor.read()
     assert not rig.sensor.fresh and rig.sensor.mismatched_samples == 1
@@ -310,7 +310,7 @@ def test_crafted_counters_across_the_wrap(wire):
 
     def sync_and_sample(counter, syncs=1):
         for _ in range(syncs):
-            rig.port.send(SYNC)
+            rig.port.sync()
         board.send(0x601, spec.SAMPLE.pack(1, 2, 3, counter))
         board.send(0x681, spec.SAMPLE.pack(4, 5, 6, counter))
         assert rig.port.wait_until(lambda: rig.sensor.frame_counter == counter, rig.timeout)
@@ -385,7 +385,7 @@ def test_driver_start_async_sends_the_golden_frame(wire):
     assert rig.node.mode == "async" and rig.node.async_period == pytest.approx(0.010)
     if wire.lockstep:  # lockstep: the board's timer runs on simulated time, ticked per SYNC
         for _ in range(30):
-            rig.port.send(SYNC)
+            rig.port.sync()
         rig.port.poll()
         assert len(rig.received(0x601)) == 3
     else:  # a threaded board ticks on the wall clock

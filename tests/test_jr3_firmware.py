@@ -200,7 +200,7 @@ def test_each_record_drives_driver_and_emulator_to_the_frames_of_its_commit(name
     assert sensor.wait_for_boot(2.0 * wire.slack)
     sensor.start()
     for _ in range(200):
-        port.send(0x080)
+        port.sync()
         assert port.wait_until(lambda: sensor.sample_pending, 2.0 * wire.slack)
         sensor.read()
     assert sensor.tared and sensor.full_scales == FS and not [e for e in events if e.kind != 'tared']

@@ -128,7 +128,7 @@ class Jr3BoardNode(SyncedNode):
         self._filtered = [0.0] * 6
         self._offsets = [0.0] * 6
         self._zero_pending = False
-        self._zeroed_sample = False   # the sample that took the offsets publishes 0
+        self._blank = True            # publish zeros: no sample yet, or the sample that took the offsets
         self._tared = False           # offsets taken since the sensor thread started
         self._carry = 0.0
         self._samples = 0
@@ -271,7 +271,7 @@ class Jr3BoardNode(SyncedNode):
         if n <= 0:
             return
         self._samples += n
-        self._zeroed_sample = False
+        self._blank = False
         if self._zero_pending:  # calibrate(): the next sample's filtered value becomes the offset
             self._filter(1)
             k = self._counts_per_unit
@@ -280,9 +280,22 @@ class Jr3BoardNode(SyncedNode):
             self._tared = True
             n -= 1
             if n == 0:
-                self._zeroed_sample = True
+                self._blank = True
                 return
-        self._filter(n)
+        # _filter(n), inlined: this runs once per cycle.
+        x = self.applied_wrench
+        y = self._filtered
+        if self._alpha >= 1.0:
+            y[:] = x
+            return
+        d = self._decay.get(n)
+        if d is None:
+            if len(self._decay) >= _DECAY_CACHE_MAX:
+                self._decay.clear()
+            d = self._decay[n] = (1.0 - self._alpha) ** n
+        for i in range(6):
+            xi = x[i]
+            y[i] = xi + (y[i] - xi) * d
 
     def _filter(self, n: int) -> None:
         """``n`` samples of the firmware filter, in closed form: y += alpha (x - y), n times."""
@@ -352,11 +365,11 @@ class Jr3BoardNode(SyncedNode):
     def _publish(self) -> None:
         if not self._ready:
             return
-        if self._zeroed_sample or (self._samples == 0 and self._counts_samples):
+        if self._blank:
             c0 = c1 = c2 = c3 = c4 = c5 = 0  # no sample yet, or the one that took the offsets
         else:
             c0, c1, c2, c3, c4, c5 = self._counts()
-        counter = self._next_counter()
+        counter = self._samples & 0xFFFF if self._counts_samples else self._next_counter()
         if self._drop_forces:
             self._drop_forces -= 1
         else:

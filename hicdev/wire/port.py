@@ -37,7 +37,7 @@ class CanPort:
         self.taps: list[Tap] = []
         self._nowait = getattr(bus, "recv_nowait", None)
         self._early: collections.deque[can.Message] = collections.deque()  # tapped, not yet dispatched
-        self.sync_count = 0           # SYNC frames sent through this port
+        self.sync_count = 0           # SYNC frames sent by sync()
         self.last_sync_time = 0.0     # control time of the last one (what a SYNC-answering node sampled)
 
     # -- subscriptions -------------------------------------------------
@@ -58,9 +58,6 @@ class CanPort:
         if not 0 <= arb_id <= 0x7FF or len(data) > 8:
             raise ValueError(f"not a standard CAN data frame: id 0x{arb_id:X}, {len(data)} bytes")
         msg = data_frame(arb_id, data)
-        if arb_id == SYNC_ID:
-            self.sync_count += 1
-            self.last_sync_time = self.now()
         if self.taps:
             if self._nowait is None:
                 self._tap_arrived()
@@ -74,7 +71,12 @@ class CanPort:
             raise can.CanOperationError(f"send of 0x{arb_id:03X}#{bytes(data).hex().upper()} failed: {exc}") from exc
 
     def sync(self) -> None:
-        """The CANopen SYNC (0x080, no data): synchronous PDOs and the JR3 answer it."""
+        """The CANopen SYNC (0x080, no data): synchronous PDOs and the JR3 answer it.
+
+        Counted, with its control time: a driver judges the samples in an answer by them.
+        """
+        self.sync_count += 1
+        self.last_sync_time = self.now()
         self.send(SYNC_ID, b"")
 
     # -- receiving -----------------------------------------------------

@@ -318,7 +318,9 @@ class CanopenSlave(SyncedNode):
         if self.sdo.xfer is not None:
             self.sdo.tick(now)
         consumer = self.consumer
-        if consumer.last is not None and consumer.expired(now):
+        last = consumer.last
+        if last is not None and now - last > consumer.timeout:  # consumer.expired(now), inlined: every SYNC
+            consumer.last = None
             self._consumer_timeout()
         if now >= self._next_hb:
             self.send(0x700 + self.node_id, bytes((self._nmt,)))
