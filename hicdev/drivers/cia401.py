@@ -75,7 +75,6 @@ class Cia401IoModule(CanopenNode):
         self._aout = 0
         self._din = self._ain = 0
         self._rx_din = self._rx_ain = 0
-        self._pending = self._fresh = False
 
     def _on_tpdo(self, msg) -> None:
         data = msg.data
@@ -151,18 +150,6 @@ class Cia401IoModule(CanopenNode):
     @property
     def analog_out_code(self) -> int:
         return self._aout
-
-    @property
-    def started(self) -> bool:
-        return self._started
-
-    @property
-    def fresh(self) -> bool:
-        return self._fresh
-
-    @property
-    def pending(self) -> bool:
-        return self._pending
 
     def close(self) -> None:
         self.port.unsubscribe(self._tpdo_cob, self._on_tpdo)

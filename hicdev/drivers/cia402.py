@@ -163,8 +163,6 @@ class CiA402Drive(CanopenNode):
         self._rx_pos = 0
         self._rx_time = 0.0
         self._rx_count = 0
-        self._pending = False
-        self._fresh = False
 
     def _on_tpdo(self, msg) -> None:
         data = msg.data
@@ -392,16 +390,6 @@ class CiA402Drive(CanopenNode):
     @property
     def enabled(self) -> bool:
         return self._state == "OPERATION ENABLED"
-
-    @property
-    def fresh(self) -> bool:
-        """The last :meth:`read` took a new TPDO sample."""
-        return self._fresh
-
-    @property
-    def pending(self) -> bool:
-        """A TPDO arrived that :meth:`read` has not taken yet (the loop waits for it after SYNC)."""
-        return self._pending
 
     def close(self) -> None:
         """Disable (best effort: never raises, also on a dead bus) and let go of the port."""

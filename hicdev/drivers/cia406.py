@@ -68,7 +68,6 @@ class Cia406Encoder(CanopenNode):
         port.subscribe(self._tpdo_cob, self._on_tpdo)
         self._rx_pos = self._rx_alarms = 0
         self._rx_time = 0.0
-        self._pending = self._fresh = False
         self._have_sample = False
         self._angle = self._velocity = 0.0
         self._t_sample = 0.0
@@ -152,18 +151,6 @@ class Cia406Encoder(CanopenNode):
     def position_counts(self) -> int:
         """The last position value 0x6004 as received."""
         return self._rx_pos
-
-    @property
-    def started(self) -> bool:
-        return self._started
-
-    @property
-    def fresh(self) -> bool:
-        return self._fresh
-
-    @property
-    def pending(self) -> bool:
-        return self._pending
 
     @property
     def healthy(self) -> bool:

@@ -54,6 +54,8 @@ class CanopenNode:
         self._seen_operational = False # a heartbeat has confirmed it since
         self._hb_timeout = 0.0         # 0: supervision off
         self._hb_lost = False
+        self._pending = False          # a cyclic PDO arrived that read() has not taken yet
+        self._fresh = False            # the last read() took a new sample
         self.last_emcy: tuple[int, int, bytes] | None = None
 
     # ------------------------------------------------------------------ events
@@ -187,6 +189,21 @@ class CanopenNode:
         silent = self.port.now() - self._hb.last_time
         self._emit("heartbeat_lost", f"no heartbeat from node {self.node_id} for {silent * 1e3:.0f} ms "
                                      f"(period {self.heartbeat_ms} ms)", disable_now=True, silent_s=silent)
+
+    @property
+    def started(self) -> bool:
+        """NMT operational, as far as this driver knows."""
+        return self._started
+
+    @property
+    def fresh(self) -> bool:
+        """The last :meth:`read` took a new sample."""
+        return self._fresh
+
+    @property
+    def pending(self) -> bool:
+        """A sample arrived that :meth:`read` has not taken yet (the loop waits for it after SYNC)."""
+        return self._pending
 
     @property
     def heartbeat_alive(self) -> bool:
