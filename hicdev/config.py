@@ -124,6 +124,49 @@ class EmulatorConfig(_Strict):
     ground_truth: bool = True
 
 
+class DisplayConfig(_Strict):
+    """The participant display (hicdev/display, docs/display.md): physical size, geometry, timing.
+
+    Lengths in metres on the screen; sigma_eta1 of the target cloud is one of them (thesis 5.4.2).
+    Defaults not from the thesis are assumed (a 24-inch 16:9 monitor at 1920 x 1080).
+    """
+
+    screen_size_m: tuple[float, float] = Field((0.531, 0.299), description="visible width, height (m); assumed")
+    pixels_per_m: float = Field(3616.0, ge=500, le=20000, description="px per m (1920 px / 0.531 m); assumed")
+    screens: tuple[int, ...] = Field((0,), min_length=1, description="monitor index per participant (one window "
+                                     "each, in handle order); e.g. [0, 1] for the dual wrist rig")
+    fullscreen: bool = True
+    frame_rate_hz: float = Field(60.0, ge=10, le=500, description="frames drawn per second")
+    arc_radius_m: float = Field(0.12, gt=0, description="radius of the grey dashed arc; assumed")
+    arc_span_rad: float = Field(0.8, gt=0, le=1.5, description="the arc runs +-this about vertical; assumed")
+    cursor_length_m: float = Field(0.03, gt=0, description="the blue line cursor, across the arc; assumed")
+    dot_radius_m: float = Field(0.004, gt=0, description="target, cloud and cart dots; assumed")
+    text_height_m: float = Field(0.012, gt=0, description="RMSE and cue text; assumed")
+    cloud_dots: int = Field(8, ge=1, le=64, description="dots of the noisy target (5.4.2)")
+    cloud_sigma_eta1_m: float = Field(0.015, ge=0, description="radial SD of a dot (5.4.2)")
+    cloud_sigma_eta2_rad: float = Field(0.080, ge=0, description="angular SD of a dot (5.4.2)")
+    cloud_sigma_eta3_rad_s: float = Field(0.070, ge=0, description="SD of a dot's angular velocity (5.4.2)")
+    cloud_replace_s: float = Field(0.1, gt=0, description="one dot replaced this often (5.4.2)")
+    torque_rad_per_nm: float = Field(0.1, gt=0, description="EMG calibration: arc angle per N m of torque; assumed")
+    workspace_scale: float = Field(0.6, gt=0, description="linear axes: screen m per rig m; assumed")
+
+    @model_validator(mode="after")
+    def _fits(self):
+        import math
+
+        w, h = self.screen_size_m
+        if not (w > 0 and h > 0):
+            raise ValueError(f"display.screen_size_m must be positive, got {self.screen_size_m}")
+        px = (round(w * self.pixels_per_m), round(h * self.pixels_per_m))
+        if min(px) < 16 or max(px) > 16384:
+            raise ValueError(f"display: screen_size_m x pixels_per_m = {px} px, need 16..16384 px a side")
+        half_height = self.arc_radius_m * (1 - math.cos(self.arc_span_rad)) / 2 + 3 * self.cloud_sigma_eta1_m
+        if self.arc_radius_m * math.sin(self.arc_span_rad) > w / 2 or half_height > h / 2:
+            raise ValueError(f"display: the arc (radius {self.arc_radius_m} m, span +-{self.arc_span_rad} rad) "
+                             f"and its cloud do not fit a {w} x {h} m screen")
+        return self
+
+
 class RigSection(_Strict):
     name: str
     kind: Literal["linear-axes"] = "linear-axes"
@@ -166,6 +209,7 @@ class RigConfig(_Strict):
     limits: LimitsConfig = Field(default_factory=LimitsConfig)
     admittance: AdmittanceConfig = Field(default_factory=AdmittanceConfig)
     emulator: EmulatorConfig = Field(default_factory=EmulatorConfig)
+    display: DisplayConfig = Field(default_factory=DisplayConfig)
     source: str = Field("", exclude=True)
     text: str = Field("", exclude=True)
 
