@@ -579,6 +579,11 @@ def _register_bayesian() -> None:
 _register_bayesian()
 
 
+from hicdev.analysis.coactivation import analyze_coactivation as _coactivation  # noqa: E402  (chapter 5, 5.4.4)
+
+analyze.add_command(_coactivation)
+
+
 from hicdev.study.cli import study as _study  # noqa: E402  (hicdev study: docs/studies.md)
 
 main.add_command(_study)
