@@ -583,6 +583,10 @@ from hicdev.analysis.coactivation import analyze_coactivation as _coactivation  
 
 analyze.add_command(_coactivation)
 
+from hicdev.display.command import display as _display  # noqa: E402  (hicdev display: docs/display.md)
+
+main.add_command(_display)
+
 
 from hicdev.study.cli import study as _study  # noqa: E402  (hicdev study: docs/studies.md)
 

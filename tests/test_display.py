@@ -309,3 +309,29 @@ def test_the_window_renderer_draws_the_same_frame_in_gl():
                            atol=3 / SMALL.pixels_per_m)
     finally:
         renderer.close()
+
+
+def test_display_show_writes_headless_frames_with_the_rig_files_geometry(tmp_path):
+    from click.testing import CliRunner
+
+    from hicdev.cli import main
+
+    rig = tmp_path / "wrist.toml"
+    rig.write_text("[rig]\nname = 'any rig kind'\n\n[display]\nscreen_size_m = [0.4, 0.25]\npixels_per_m = 1000\n"
+                   "frame_rate_hz = 20\n")
+    out = tmp_path / "frames"
+    result = CliRunner().invoke(main, ["display", "show", "--rig", str(rig), "--scene", "wrist-noisy",
+                                       "--seconds", "1", "--png", str(out)])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["frames"] == 20 and summary["frame_time_ms"]["median"] > 0
+    pngs = sorted(out.glob("*.png"))
+    assert len(pngs) == 2
+    from PIL import Image
+
+    img = np.asarray(Image.open(pngs[0]).convert("RGB"))
+    assert img.shape == (250, 400, 3) and mask(img, sc.RED).any() and mask(img, sc.BLUE).any()
+    rig.write_text("[display]\ncloud_dots = 0\n")
+    result = CliRunner().invoke(main, ["display", "show", "--rig", str(rig), "--png", str(out)])
+    assert result.exit_code == 1 and "display: cloud_dots" in result.output
+    assert len(result.output.strip().splitlines()) == 1

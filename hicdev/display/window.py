@@ -38,7 +38,11 @@ class WindowRenderer:
         self.cfg = cfg
         pyglet = _pyglet(headless)
         self._pyglet = pyglet
-        screens = pyglet.display.get_display().get_screens()
+        try:
+            screens = pyglet.display.get_display().get_screens()
+        except Exception as exc:  # pyglet raises its own per platform (no X server, no EGL)
+            raise RuntimeError(f"cannot open a display window: {exc} (no display server? headless frames: "
+                               "hicdev display show --png DIR)") from None
         if not 0 <= screen < len(screens):
             raise RuntimeError(f"display screen {screen} does not exist: this PC has {len(screens)} monitor(s)")
         width, height = size_px(cfg)
