@@ -7,6 +7,7 @@ marked xfail (strict) with the numbers, and is in docs/wrist-model.md.
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from hicdev.models.wrist import WristParams
@@ -40,7 +41,34 @@ def test_temporal_mean_maximum_of_cn_is_plausible_and_above_nc(model3):
     assert model3["CN"]["k_w_max"] > model3["NC"]["k_w_max"]
 
 
-@pytest.mark.xfail(strict=True, reason="our NC maximum is about 8.6 Nm/rad (thesis 14.24): the model's k_w levels "
-                                       "are about half the thesis' in the noisy conditions; docs/wrist-model.md")
+@pytest.mark.xfail(strict=True, reason="our NC maximum is about 8.6 Nm/rad (thesis 14.24). It follows from the "
+                                       "stated parameters: even solo, eq. 5.26-5.29 give at most 14.3 Nm/rad at any "
+                                       "sigma_v (thesis SC 20.13), and with eta_int,3 <= 0 (noisy sigma_v above the "
+                                       "sign change) NC stays below 9.8; docs/wrist-model.md, 'The stiffness levels'")
 def test_temporal_mean_maximum_of_nc_is_plausible(model3):
     assert 10.0 <= model3["NC"]["k_w_max"] <= 35.0
+
+
+@pytest.fixture(scope="module")
+def solo():
+    from hicdev.models.wrist_dyad import Condition, simulate
+
+    scen, p = load_scenarios(), WristParams(interaction="3")
+    out = {}
+    for name, key in (("SC", "clean"), ("SN", "noisy")):
+        runs = [simulate(p, 50, (scen[key],), seed, label=name) for seed in (1, 2, 3)]
+        out[name] = Condition(abs(np.concatenate([r.error[0] for r in runs])),
+                              np.concatenate([r.k_w[0] for r in runs]), runs[0].t).summary()
+    return out
+
+
+def test_solo_stiffness_falls_with_visual_noise(solo):
+    assert solo["SC"]["k_w_mean"] > solo["SN"]["k_w_mean"] > 2.0  # the dead zone of eq. 5.28 (5.5.3, Fig. 5.11b)
+
+
+@pytest.mark.xfail(strict=True, reason="the solo maxima are SC 11.1, SN 6.8 Nm/rad (thesis 20.13, 17.19, 5.6): the "
+                                       "levels the thesis' parameters give in a literal implementation; "
+                                       "bench/bench_wrist_levels.py, docs/wrist-model.md")
+def test_solo_maxima_are_the_thesis(solo):
+    assert solo["SC"]["k_w_max"] == pytest.approx(20.13, rel=0.15)
+    assert solo["SN"]["k_w_max"] == pytest.approx(17.19, rel=0.15)

@@ -2,8 +2,8 @@
 
 Input today: one **trial table** per session (CSV), one row per participant and
 trial, the trial's means over t > 10 s (the rows a dyadic session's recording
-gives once the wrist-rig recordings exist; docs/display.md, "Coactivation
-analysis"):
+gives once the wrist-rig recordings exist; docs/wrist-model.md, "The
+coactivation statistics"):
 
 | column | meaning |
 |---|---|
@@ -145,7 +145,7 @@ def analyze_coactivation(sessions: tuple[str, ...], as_json: bool, report_dir: s
     """Chapter 5's coactivation statistics over dyadic sessions (section 5.4.4).
 
     Each SESSION is its trial table (CSV: participant, condition, trial, abs_a_ra, a_ca,
-    abs_error_deg; docs/display.md). Prints per condition the mean normalised a_CA and
+    abs_error_deg; docs/wrist-model.md). Prints per condition the mean normalised a_CA and
     abs(a_RA) and abs(e_theta), and the 2 x 2 repeated-measures ANOVA of each (Mauchly
     over the four conditions, Huynh-Feldt when violated, Bonferroni post hoc).
     """
