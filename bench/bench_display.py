@@ -5,7 +5,8 @@
 Draws the noisy wrist scenario (arc, cursor, eight moving dots) at the rig
 file's default geometry (1920 x 1081 px) and reports the measured frame times
 (FrameRecord.frame_time_s: building the scene, drawing, flipping) of the
-headless Pillow raster and, with --window, of the pyglet renderer on an
+headless Pillow raster, of the record-only renderer (what a lockstep session
+pays per frame: the scene and its record, no pixels) and, with --window, of the pyglet renderer on an
 off-screen EGL context (Mesa's software GL here; a lab PC's GPU is faster and
 flips on vsync). Segments alternate between the renderers so that machine
 load hits both alike.
@@ -19,7 +20,7 @@ import math
 import numpy as np
 
 from hicdev.config import DisplayConfig
-from hicdev.display import WristDisplay
+from hicdev.display import RecordOnlyRenderer, WristDisplay
 
 
 def frames(display: WristDisplay, n: int, start: int) -> list[float]:
@@ -37,7 +38,8 @@ def main() -> None:
     ap.add_argument("--window", action="store_true", help="also the pyglet renderer, headless (EGL)")
     args = ap.parse_args()
     cfg = DisplayConfig()
-    displays = {"raster": WristDisplay(cfg, seed=1)}
+    displays = {"raster": WristDisplay(cfg, seed=1),
+                "record only (lockstep)": WristDisplay(cfg, seed=1, renderer=RecordOnlyRenderer())}
     if args.window:
         from hicdev.display.window import WindowRenderer
 

@@ -17,7 +17,7 @@ import pytest
 from scipy import ndimage
 
 from hicdev.config import ConfigError, DisplayConfig, parse_rig
-from hicdev.display import AxesDisplay, WristDisplay, trial_rmse
+from hicdev.display import AxesDisplay, RecordOnlyRenderer, WristDisplay, trial_rmse
 from hicdev.display import scene as sc
 from hicdev.display.raster import to_px
 from hicdev.models.wrist_participant import WristParticipant
@@ -36,9 +36,13 @@ def mask(img: np.ndarray, color) -> np.ndarray:
 
 def blobs(img: np.ndarray, color) -> list[tuple[float, float]]:
     """Centroids (x, y in image coordinates, pixel centres at i + 0.5) of the regions of exactly ``color``."""
-    m = mask(img, color)
-    labels, n = ndimage.label(m)
-    return [(c[1] + 0.5, c[0] + 0.5) for c in ndimage.center_of_mass(m, labels, range(1, n + 1))]
+    labels, n = ndimage.label(mask(img, color))
+    ys, xs = np.nonzero(labels)
+    lab = labels[ys, xs]
+    count = np.bincount(lab, minlength=n + 1)[1:]
+    cx = np.bincount(lab, xs + 0.5, minlength=n + 1)[1:] / count
+    cy = np.bincount(lab, ys + 0.5, minlength=n + 1)[1:] / count
+    return list(zip(cx.tolist(), cy.tolist()))
 
 
 def expected_px(cfg, radius, angle):
@@ -50,7 +54,8 @@ def test_clean_scenario_frame_is_black_grey_blue_and_one_red_dot():
     d.trial_start(0.0, "clean")
     rec = d.draw(0.5, angle=-0.12, target=0.21)
     img = pixels(d)
-    colours = {tuple(int(v) for v in c) for c in np.unique(img.reshape(-1, 3), axis=0)}
+    packed = np.unique((img[..., 0].astype(np.int32) << 16) | (img[..., 1].astype(np.int32) << 8) | img[..., 2])
+    colours = {(int(c) >> 16, (int(c) >> 8) & 255, int(c) & 255) for c in packed}
     assert colours == {sc.BLACK, sc.GREY, sc.BLUE, sc.RED}
     assert tuple(img[0, 0]) == sc.BLACK and mask(img, sc.BLACK).mean() > 0.95
     # one red dot, on the arc at the target angle
@@ -91,7 +96,7 @@ def test_arc_is_grey_dashed_and_on_the_radius():
 
 
 def test_noisy_scenario_draws_eight_red_dots_where_the_record_says():
-    cfg = DisplayConfig(pixels_per_m=3000.0, dot_radius_m=0.0015)  # small dots: fewer touch
+    cfg = DisplayConfig(screen_size_m=(0.3, 0.2), pixels_per_m=3000.0, dot_radius_m=0.0015)  # small dots: few touch
     d = WristDisplay(cfg, seed=5)
     d.trial_start(0.0, "noisy")
     checked = 0
@@ -114,8 +119,9 @@ def test_noisy_scenario_draws_eight_red_dots_where_the_record_says():
 
 def test_cloud_parameters_have_the_thesis_sds_over_many_frames():
     """eta_1, eta_2, eta_3 recovered from what was drawn: per dot, its screen radius and its angle to
-    the target over its 800 ms life (a straight line in time: intercept at birth eta_2, slope eta_3)."""
-    d = WristDisplay(SMALL, seed=11)
+    the target over its 800 ms life (a straight line in time: intercept at birth eta_2, slope eta_3).
+    From the frame records, which the test above ties to the pixels."""
+    d = WristDisplay(SMALL, seed=11, renderer=RecordOnlyRenderer())
     d.trial_start(0.0, "noisy")
     track: dict[int, list] = {}
     pivot = np.array(sc.pivot(SMALL))
@@ -148,7 +154,7 @@ def test_cloud_parameters_have_the_thesis_sds_over_many_frames():
 
 
 def test_one_dot_is_replaced_every_100_ms_and_each_lives_800_ms():
-    d = WristDisplay(SMALL, seed=2)
+    d = WristDisplay(SMALL, seed=2, renderer=RecordOnlyRenderer())
     t0 = 1.234
     d.trial_start(t0, "noisy")
     seen: dict[int, list[float]] = {}
@@ -335,3 +341,12 @@ def test_display_show_writes_headless_frames_with_the_rig_files_geometry(tmp_pat
     result = CliRunner().invoke(main, ["display", "show", "--rig", str(rig), "--png", str(out)])
     assert result.exit_code == 1 and "display: cloud_dots" in result.output
     assert len(result.output.strip().splitlines()) == 1
+
+
+def test_record_only_frames_carry_the_same_contents():
+    a, b = WristDisplay(SMALL, seed=9), WristDisplay(SMALL, seed=9, renderer=RecordOnlyRenderer())
+    for d in (a, b):
+        d.trial_start(0.0, "noisy")
+    for k in range(30):
+        ra, rb = a.draw(k / 60, 0.1, 0.2), b.draw(k / 60, 0.1, 0.2)
+        assert ra.dots == rb.dots and ra.dot_ids == rb.dot_ids and ra.cursor_angle == rb.cursor_angle

@@ -63,6 +63,20 @@ def trial_rmse(errors_rad) -> float:
     return float(np.sqrt(np.mean(e**2)))
 
 
+class RecordOnlyRenderer:
+    """Draws nothing: the frames' contents are still recorded (lockstep sessions, where pixels are not
+    wanted and a raster per frame would cost more than the control loop)."""
+
+    def render(self, scene: sc.Scene) -> None:
+        pass
+
+    def flip(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 class _Screen:
     """The part every display shares: renderer, frame pacing, timing, records."""
 
@@ -88,7 +102,8 @@ class _Screen:
         record.frame_interval_s = None if self._shown_at is None else now - self._shown_at
         self._shown_at = now
         period = 1.0 / self.cfg.frame_rate_hz
-        self._next_due = t + period if self._next_due is None else max(self._next_due + period, t)
+        nxt = t + period if self._next_due is None else self._next_due + period
+        self._next_due = nxt if nxt > t else t + period  # late (or a jump in t): the schedule moves on
         self.frames += 1
         self.last, self.last_scene = record, scene
         if self.on_frame is not None:
@@ -188,7 +203,8 @@ class WristDisplay(_Screen):
                 dots = [sc.polar(cfg, cfg.arc_radius_m, target)]
             else:
                 radius, ang = self.cloud.polar(t, target)
-                dots = [sc.polar(cfg, r, a) for r, a in zip(radius, ang)]
+                px, py = sc.pivot(cfg)
+                dots = list(zip((px + radius * np.sin(ang)).tolist(), (py + radius * np.cos(ang)).tolist()))
                 rec.dot_ids = self.cloud.ids.tolist()
         elif self.mode == "calibration":
             color, role = sc.YELLOW, "torque_target"

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 from hicdev.config import DisplayConfig
 
@@ -84,8 +85,17 @@ def polar(cfg: DisplayConfig, radius: float, angle: float) -> Point:
     return px + radius * math.sin(angle), py + radius * math.cos(angle)
 
 
+@lru_cache(maxsize=16)
+def _dashed_arc(cfg: DisplayConfig, dashes: int) -> tuple[Segment, ...]:
+    return tuple(_arc_segments(cfg, dashes))
+
+
 def dashed_arc(cfg: DisplayConfig, dashes: int = 24) -> list[Segment]:
     """The grey dashed arc: ``dashes`` dashes, each half of its share of the arc, drawn as chords of 4 pieces."""
+    return list(_dashed_arc(cfg, dashes))
+
+
+def _arc_segments(cfg: DisplayConfig, dashes: int) -> list[Segment]:
     span, out = cfg.arc_span_rad, []
     share = 2 * span / dashes
     width = max(2.0 / cfg.pixels_per_m, 0.001)
