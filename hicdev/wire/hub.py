@@ -34,6 +34,13 @@ class Hub:
         self.clock: Callable[[], float] | None = None
 
 
+    def rewire(self) -> None:
+        """Each endpoint's list of receivers (handler or queue), rebuilt when an endpoint or handler changes."""
+        for ep in self.endpoints:
+            ep._peers = [other._receiver() for other in self.endpoints
+                         if other is not ep or ep.receive_own_messages]
+
+
 def get_hub(channel: object) -> Hub:
     with _hubs_lock:
         hub = _hubs.get(channel)
@@ -50,20 +57,20 @@ class HubBus(can.BusABC):
         self.receive_own_messages = receive_own_messages
         self._queue: collections.deque[can.Message] = collections.deque()
         self._handler: Callable[[can.Message], None] | None = None
+        self._peers: list[Callable[[can.Message], None]] = []  # how each other endpoint takes a frame
         self.hub = get_hub(channel)
         self.hub.endpoints.append(self)
         super().__init__(channel=channel, **kwargs)
         self.channel = channel
+        self.hub.rewire()
 
     def set_handler(self, handler: Callable[[can.Message], None] | None) -> None:
         """Receive frames by a direct call instead of the queue (emulator nodes)."""
         self._handler = handler
+        self.hub.rewire()
 
-    def _arrive(self, msg: can.Message) -> None:
-        if self._handler is not None:
-            self._handler(msg)
-        else:
-            self._queue.append(msg)
+    def _receiver(self) -> Callable[[can.Message], None]:
+        return self._handler if self._handler is not None else self._queue.append
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         hub = self.hub
@@ -71,13 +78,8 @@ class HubBus(can.BusABC):
             msg.timestamp = hub.clock()
         msg.channel = self.channel
         # Hand the frame to every other endpoint now (this runs for every frame).
-        for ep in hub.endpoints:
-            if ep is self and not self.receive_own_messages:
-                continue
-            if ep._handler is not None:
-                ep._handler(msg)
-            else:
-                ep._queue.append(msg)
+        for receive in self._peers:
+            receive(msg)
 
     def _recv_internal(self, timeout: float | None):
         if self._queue:
@@ -99,6 +101,7 @@ class HubBus(can.BusABC):
     def shutdown(self) -> None:
         if self in self.hub.endpoints:
             self.hub.endpoints.remove(self)
+            self.hub.rewire()
         with _hubs_lock:
             if not self.hub.endpoints and _hubs.get(self.hub.channel) is self.hub:
                 del _hubs[self.hub.channel]
