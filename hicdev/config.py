@@ -12,6 +12,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from hicdev.specs.frame_sets import FRAME_SETS, HEARTBEAT_BYTES, JR3_FRAME_BYTES, JR3_FRAMES_PER_SYNC
+from hicdev.wire.budget import ChannelBudget, Frames
 from hicdev.wire.bus import BusError, parse_bus
 from hicdev.wire.participant_link import parse_address
 
@@ -40,6 +42,18 @@ class Jr3Config(_Strict):
     cutoff_hz: float = Field(125.0, ge=0, le=500, description="firmware low-pass; 0 = unfiltered")
     axis_map: tuple[int, int] = Field((0, 1), description="sensor force components along rig x1, x2")
     axis_sign: tuple[Literal[1, -1], Literal[1, -1]] = (1, 1)
+    bus: str | None = Field(None, description="a CAN channel of the JR3's own (INTERFACE:CHANNEL), with a SYNC "
+                                              "of its own; None: the JR3 shares rig.bus with the drives")
+
+    @field_validator("bus")
+    @classmethod
+    def _bus(cls, v):
+        if v is not None:
+            try:
+                parse_bus(v)
+            except BusError as exc:
+                raise ValueError(str(exc)) from None
+        return v
 
     @field_validator("firmware")
     @classmethod
@@ -132,6 +146,11 @@ class RigSection(_Strict):
     emulator_peer: bool = Field(False, description="the bus is served by an emulator in another process "
                                                    "(hicdev emulate), not by real drives: lockstep is allowed")
     period_us: int = Field(1000, ge=250, le=20000, description="control cycle (SYNC) period")
+    bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="CAN bitrate of the rig's bus(es), "
+                         "bit/s (CAN 2.0: at most 1 Mbit/s); the bus budget of one cycle is checked against it")
+    frame_set: Literal["full", "lean"] = Field(
+        "full", description="the drives' PDOs (hicdev/specs/frame_sets.py): 'full' = controlword + target every "
+                            "cycle; 'lean' = target every cycle, the controlword only when it changes")
     heartbeat_ms: int = Field(100, ge=10, le=10000)
     master_node_id: int = Field(127, ge=1, le=127, description="the controller's own heartbeat node id")
     master_heartbeat_ms: int = Field(100, ge=10, le=10000, description="how often the controller's heartbeat goes out")
@@ -187,6 +206,24 @@ class RigConfig(_Strict):
         return self
 
     @model_validator(mode="after")
+    def _fits_the_bus(self):
+        if self.jr3.bus is not None and self.jr3.bus == self.rig.bus:
+            raise ValueError(f"jr3.bus: {self.jr3.bus} is rig.bus; leave jr3.bus out to share the drives' bus")
+        budgets = bus_budget(self)
+        over = [b for b in budgets if not b.fits]
+        if over:
+            fixes = []
+            if self.jr3.bus is None:
+                fixes.append("give the JR3 its own channel (jr3.bus)")
+            if self.rig.frame_set == "full":
+                fixes.append("choose rig.frame_set = 'lean'")
+            fix = " and ".join(fixes) + ", or " if fixes else ""
+            raise ValueError(f"rig.period_us: {self.rig.period_us} us does not fit the bus: "
+                             + "; ".join(b.describe() for b in over)
+                             + f"; {fix}choose a longer period (hicdev/wire/budget.py)")
+        return self
+
+    @model_validator(mode="after")
     def _link_needs_peer(self):
         if self.rig.participant_link is not None and not self.rig.emulator_peer:
             raise ValueError("rig.participant_link: only an emulator in another process (emulator_peer = true) "
@@ -204,6 +241,27 @@ class RigConfig(_Strict):
         except BusError as exc:
             raise ConfigError(f"--bus: {exc}") from None
         return self.model_copy(update={"rig": self.rig.model_copy(update={"bus": bus})})
+
+
+def bus_budget(cfg: RigConfig) -> list[ChannelBudget]:
+    """The frames of one control cycle on each CAN channel of the rig (hicdev/wire/budget.py)."""
+    r = cfg.rig
+    fs = FRAME_SETS[r.frame_set]
+    period = r.period_us * 1e-6
+    n_axes = len(cfg.axes)
+    jr3 = [Frames("JR3 forces/moments", JR3_FRAMES_PER_SYNC, JR3_FRAME_BYTES)]
+    drives = ChannelBudget(r.bus, r.bitrate, period, [
+        Frames("SYNC", 1, 0),
+        Frames("RPDO1", n_axes, fs.size(fs.rpdo1)),
+        Frames("TPDO1", n_axes, fs.size(fs.tpdo1)),
+        *(jr3 if cfg.jr3.bus is None else []),
+        # The drives' heartbeats and the controller's, at their average rate (the JR3 board sends none).
+        Frames("heartbeat", n_axes * period / (r.heartbeat_ms * 1e-3) + period / (r.master_heartbeat_ms * 1e-3),
+               HEARTBEAT_BYTES),
+    ])
+    if cfg.jr3.bus is None:
+        return [drives]
+    return [drives, ChannelBudget(cfg.jr3.bus, r.bitrate, period, [Frames("SYNC", 1, 0), *jr3])]
 
 
 def _known_keys(model: type[BaseModel] | None, loc: tuple) -> list[str]:

@@ -61,6 +61,17 @@ class EmulatedRig:
             self.host = ThreadedHost(bus, self.sim, lockstep=lockstep)
             if start_thread:
                 self.host.start()
+        self.sensor_host = None  # the JR3's own channel (jr3.bus), if it has one
+        if self.sim.sensor_channel is not None:
+            url = config.jr3.bus
+            on_hub = lockstep and parse_bus(url).interface in ("virtual", "hicdev-lockstep")
+            sbus = open_bus(url, lockstep=on_hub)
+            if on_hub:
+                self.sensor_host = LockstepHost(sbus, self.sim.sensor_channel)
+            else:
+                self.sensor_host = ThreadedHost(sbus, self.sim.sensor_channel, lockstep=lockstep)
+                if start_thread:
+                    self.sensor_host.start()
         self.sim.power_on()
 
     def _close_listener(self) -> None:
@@ -71,6 +82,8 @@ class EmulatedRig:
     def close(self) -> None:
         self._close_listener()
         self.host.close()
+        if self.sensor_host is not None:
+            self.sensor_host.close()
 
 
 class LinearAxesRig:
@@ -88,7 +101,13 @@ class LinearAxesRig:
         spec = parse_bus(config.rig.bus)
         hub = lockstep and self.emulate and spec.interface == "virtual"
         self.port = CanPort(open_bus(spec, lockstep=hub))
+        self.jr3_port = self.port  # the JR3's channel: its own (jr3.bus), driven with the drives' port
         try:
+            if config.jr3.bus is not None:
+                jspec = parse_bus(config.jr3.bus)
+                jhub = lockstep and self.emulate and jspec.interface == "virtual"
+                self.jr3_port = CanPort(open_bus(jspec, lockstep=jhub))
+                self.port.link(self.jr3_port)
             if self.emulate:
                 self.emulator = EmulatedRig(config, lockstep=lockstep, participant=participant)
             elif config.rig.participant_link:
@@ -103,11 +122,11 @@ class LinearAxesRig:
                             position_limits=_backstop(config.limits.workspace[i]),
                             master_node_id=config.rig.master_node_id,
                             master_timeout_ms=config.rig.master_timeout_ms,
-                            events=self._event)
+                            frame_set=config.rig.frame_set, events=self._event)
                 for i, name in enumerate(("x1", "x2"))
             ]
             j = config.jr3
-            self.force = Jr3Sensor(self.port, j.node_id, "jr3",
+            self.force = Jr3Sensor(self.jr3_port, j.node_id, "jr3",
                                    id_map=id_map_named(j.firmware),
                                    cutoff_hz=j.cutoff_hz, sync_period_s=config.period, events=self._event)
             if self.emulator is not None:
@@ -213,6 +232,8 @@ class LinearAxesRig:
             self.link.close()
             self.link = None
         if self.port is not None:
+            if self.jr3_port is not self.port:
+                self.jr3_port.close()
             self.port.close()
             self.port = None
         if pending is not None:

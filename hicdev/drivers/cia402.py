@@ -23,6 +23,7 @@ from hicdev.drivers.canopen import nmt_command
 from hicdev.drivers.node import CanopenNode
 from hicdev.specs import spec_path
 from hicdev.specs.copley_units import to_drive
+from hicdev.specs.frame_sets import FRAME_SETS
 from hicdev.wire.port import CanPort
 
 EDS_NAME = "copley_thrusttube.eds"
@@ -72,6 +73,8 @@ def copley_faults(bits: int) -> str:
 
 
 _RPDO1 = struct.Struct("<Hl")  # controlword, target position
+_TARGET = struct.Struct("<l")        # lean RPDO1: target position
+_CONTROLWORD = struct.Struct("<H")   # lean RPDO2: controlword
 _TPDO1 = struct.Struct("<Hl")  # statusword, position actual
 _INT32 = (-(1 << 31), (1 << 31) - 1)
 
@@ -97,7 +100,7 @@ class CiA402Drive(CanopenNode):
         (0x607D, 1): "w", (0x607D, 2): "w",
         (0x1016, 1): "w",
         (0x1400, 1): "w", (0x1400, 2): "w", (0x1800, 1): "w", (0x1800, 2): "w",
-        (0x1401, 1): "w", (0x1801, 1): "w",
+        (0x1401, 1): "w", (0x1801, 1): "w", (0x1401, 2): "w", (0x1601, 0): "rw", (0x1601, 1): "rw",
         (0x1600, 0): "rw", (0x1600, 1): "rw", (0x1600, 2): "rw",
         (0x1A00, 0): "rw", (0x1A00, 1): "rw", (0x1A00, 2): "rw",
     }
@@ -107,8 +110,8 @@ class CiA402Drive(CanopenNode):
     }
     DEVICE_PROFILE = DEVICE_PROFILE_402
     DEVICE_KIND = "CiA 402 drive"
-    RPDO1_MAP = (0x60400010, 0x607A0020)
-    TPDO1_MAP = (0x60410010, 0x60640020)
+    RPDO1_MAP = FRAME_SETS["full"].rpdo1
+    TPDO1_MAP = FRAME_SETS["full"].tpdo1
 
     def __init__(self, port: CanPort, node_id: int, name: str, counts_per_m: float = 1e6,
                  cycle_period_us: int = 1000, heartbeat_ms: int = 100,
@@ -116,7 +119,7 @@ class CiA402Drive(CanopenNode):
                  following_error_m: float = 0.01, quick_stop_decel: float = 20.0, quick_stop_option: int = 2,
                  state_timeout: float = 1.0, eds: str | None = None,
                  position_limits: tuple[float, float] | None = None,
-                 master_node_id: int = 0, master_timeout_ms: int = 0):
+                 master_node_id: int = 0, master_timeout_ms: int = 0, frame_set: str = "full"):
         if not 1 <= node_id <= 127:
             raise ValueError(f"{name}: CANopen node id {node_id} is not in 1..127")
         if position_limits is not None and not position_limits[0] < position_limits[1]:
@@ -134,6 +137,8 @@ class CiA402Drive(CanopenNode):
             raise ValueError(f"{name}: heartbeat {heartbeat_ms} ms is outside 0..65535 ms")
         if not following_error_m > 0 or not quick_stop_decel > 0:
             raise ValueError(f"{name}: following_error_m and quick_stop_decel must be > 0")
+        if frame_set not in FRAME_SETS:
+            raise ValueError(f"{name}: frame set {frame_set!r} is not one of {', '.join(FRAME_SETS)}")
         if not 0 <= quick_stop_option <= 8:
             raise ValueError(f"{name}: quick stop option {quick_stop_option} is not a CiA 402 option (0..8)")
         super().__init__(port, node_id, name, eds or eds_path(), heartbeat_ms, events, sdo_timeout, state_timeout)
@@ -144,7 +149,10 @@ class CiA402Drive(CanopenNode):
         self.following_error_m = float(following_error_m)
         self.quick_stop_decel = float(quick_stop_decel)
         self.quick_stop_option = int(quick_stop_option)
+        self.frame_set = FRAME_SETS[frame_set]
         self._rpdo_cob = 0x200 + node_id
+        # The lean frame set sends the controlword in RPDO2, only when it changes (specs/frame_sets.py).
+        self._cw_cob = 0x300 + node_id if self.frame_set.rpdo2 else None
         self._tpdo_cob = 0x180 + node_id
         port.subscribe(self._tpdo_cob, self._on_tpdo)
         self._send = port.send
@@ -152,6 +160,7 @@ class CiA402Drive(CanopenNode):
         self._unpack = _TPDO1.unpack_from
 
         self._controlword = CW_DISABLE_VOLTAGE
+        self._cw_on_drive = None   # the controlword last sent to the drive (None: not known)
         self._target_counts = 0
         self._statusword = 0
         self._state = _STATE_BY_BITS[0]
@@ -197,9 +206,13 @@ class CiA402Drive(CanopenNode):
             lo, hi = sorted(round(x * self.counts_per_m) for x in self.position_limits)
             self._write(0x607D, 1, lo)
             self._write(0x607D, 2, hi)
-        self._map_pdo(0x1400, 0x1600, self._rpdo_cob, 255, self.RPDO1_MAP)
-        self._map_pdo(0x1800, 0x1A00, self._tpdo_cob, 1, self.TPDO1_MAP)
-        for comm, cob in ((0x1401, 0x300), (0x1801, 0x280)):
+        fs = self.frame_set
+        self._map_pdo(0x1400, 0x1600, self._rpdo_cob, 255, fs.rpdo1)
+        self._map_pdo(0x1800, 0x1A00, self._tpdo_cob, 1, fs.tpdo1)
+        if fs.rpdo2:
+            self._map_pdo(0x1401, 0x1601, self._cw_cob, 255, fs.rpdo2)
+        unused = ((0x1801, 0x280),) if fs.rpdo2 else ((0x1401, 0x300), (0x1801, 0x280))
+        for comm, cob in unused:
             if comm in self.od:
                 self._write(comm, 1, 0x80000000 | (cob + self.node_id))
         self.start()
@@ -219,14 +232,26 @@ class CiA402Drive(CanopenNode):
         """A controlword now: by RPDO when the drive is operational (applied on receipt), else by SDO."""
         self._controlword = cw
         if self._started:
+            self._pdo_controlword(cw)
+        else:
+            self._sdo_controlword(cw)
+
+    def _pdo_controlword(self, cw: int) -> None:
+        """The controlword by RPDO (applied on receipt): RPDO2 alone (lean), or RPDO1 with the target."""
+        if self._cw_cob is None:
             self._send(self._rpdo_cob, self._pack(cw, self._target_counts))
         else:
-            self._write(0x6040, 0, cw)
+            self._send(self._cw_cob, _CONTROLWORD.pack(cw))
+        self._cw_on_drive = cw
+
+    def _sdo_controlword(self, cw: int) -> None:
+        self._write(0x6040, 0, cw)
+        self._cw_on_drive = cw
 
     def _transition(self, cw: int, expected: tuple[str, ...], action: str) -> str:
         """Send ``cw`` by SDO (confirmed) and verify the state from the statusword (SDO or TPDO)."""
         self._controlword = cw
-        self._write(0x6040, 0, cw)
+        self._sdo_controlword(cw)
         rx0 = self._rx_count
         deadline = self.port.wall() + self.state_timeout
         while True:
@@ -313,18 +338,19 @@ class CiA402Drive(CanopenNode):
         self._controlword = words[-1]
         if self._started:
             for cw in words:
-                self._send(self._rpdo_cob, self._pack(cw, self._target_counts))
+                self._pdo_controlword(cw)
         else:  # not operational (NMT STOPPED behind our back, say): no PDO reaches it, SDO will
             nmt_command(self.port, "pre-operational", self.node_id)
             for cw in words:  # unconfirmed expedited SDO downloads of 0x6040
                 self._send(0x600 + self.node_id, bytes((0x2B, 0x40, 0x60, 0x00, cw & 0xFF, cw >> 8, 0, 0)))
+            self._cw_on_drive = None  # unconfirmed: the next write() sends it again (lean)
 
     def fault_reset(self) -> None:
         """Rising edge of controlword bit 7; verified: the drive leaves FAULT for switch on disabled."""
-        self._write(0x6040, 0, CW_DISABLE_VOLTAGE)  # bit 7 low first: the reset is its rising edge
+        self._sdo_controlword(CW_DISABLE_VOLTAGE)  # bit 7 low first: the reset is its rising edge
         self._transition(CW_FAULT_RESET, ("SWITCH ON DISABLED",), "fault reset")
         self._controlword = CW_DISABLE_VOLTAGE
-        self._write(0x6040, 0, CW_DISABLE_VOLTAGE)
+        self._sdo_controlword(CW_DISABLE_VOLTAGE)
 
     # ------------------------------------------------------------------ cycle
     def set_target(self, position: float) -> None:
@@ -335,11 +361,16 @@ class CiA402Drive(CanopenNode):
         self._target_counts = counts
 
     def write(self) -> None:
-        """Send RPDO1: controlword + target position."""
+        """Send RPDO1: controlword + target position (full), or the target and a changed controlword (lean)."""
         if not self._started:
             raise DeviceError(f"{self.name}: write() before configure(): RPDO1 is not mapped and the drive "
                               "is not NMT operational")
-        self._send(self._rpdo_cob, self._pack(self._controlword, self._target_counts))
+        if self._cw_cob is None:
+            self._send(self._rpdo_cob, self._pack(self._controlword, self._target_counts))
+            return
+        if self._controlword != self._cw_on_drive:
+            self._pdo_controlword(self._controlword)
+        self._send(self._rpdo_cob, _TARGET.pack(self._target_counts))
 
     def read(self) -> None:
         """Take the latest TPDO1 (position, velocity estimate, statusword); check the heartbeat."""

@@ -63,7 +63,11 @@ class LinearAxesSim(NodeGroup):
         # link's thread, applied here at the start of the next cycle, before the participant steps.
         self.inbox: deque = deque()
         self.refused_instructions: list[tuple[float, dict, str]] = []  # (t, instruction, reason)
-        super().__init__([*self.drives, self.jr3], period=self._period)
+        # With a CAN channel of its own (jr3.bus) the JR3 hears its own SYNC there (sensor_channel);
+        # the physics still take its samples here, on the drives' SYNC.
+        own_channel = j.bus is not None
+        self.sensor_channel = SensorChannel(self) if own_channel else None
+        super().__init__(list(self.drives) if own_channel else [*self.drives, self.jr3], period=self._period)
 
     def _apply(self, participant, instruction: dict) -> None:
         """An instruction from the link; one the participant cannot follow is kept, not raised.
@@ -100,6 +104,8 @@ class LinearAxesSim(NodeGroup):
     def power_on(self) -> None:
         for node in self.nodes:
             node.power_on()
+        if self.sensor_channel is not None:
+            self.jr3.power_on()
 
     def handle_state(self):
         d1, d2 = self.drives
@@ -149,3 +155,22 @@ class LinearAxesSim(NodeGroup):
         w[self._map[0]] = self._sign[0] * fs[0]
         w[self._map[1]] = self._sign[1] * fs[1]
         self.jr3.advance(dt)
+
+
+class SensorChannel:
+    """The JR3 on a CAN channel of its own: a simulation for that channel's host.
+
+    Its SYNC makes the board send the sample the rig's physics took at the
+    drives' SYNC (in lockstep the controller sends both SYNCs in one cycle,
+    the drives' first); its commands and timers are served here.
+    """
+
+    def __init__(self, sim: LinearAxesSim):
+        self.sim = sim
+        self.nodes = [sim.jr3]
+
+    def time(self) -> float:
+        return self.sim.t
+
+    def on_sync(self) -> None:
+        self.sim.jr3.sync_publish()

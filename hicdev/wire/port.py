@@ -37,8 +37,19 @@ class CanPort:
         self.taps: list[Tap] = []
         self._nowait = getattr(bus, "recv_nowait", None)
         self._early: collections.deque[can.Message] = collections.deque()  # tapped, not yet dispatched
+        self._linked: list[CanPort] = []  # other channels of the rig, driven with this one (link())
         self.sync_count = 0           # SYNC frames sent by sync()
         self.last_sync_time = 0.0     # control time of the last one (what a SYNC-answering node sampled)
+
+    def link(self, other: "CanPort") -> None:
+        """Drive another CAN channel of the same rig with this port.
+
+        Its SYNC goes out right after ours, it is polled with us, it runs on our
+        control time (whatever ``now`` becomes later) and its frames reach our taps.
+        """
+        other.now = lambda: self.now()
+        other.taps = self.taps
+        self._linked.append(other)
 
     # -- subscriptions -------------------------------------------------
     def subscribe(self, arb_id: int | None, handler: Handler) -> None:
@@ -78,6 +89,8 @@ class CanPort:
         self.sync_count += 1
         self.last_sync_time = self.now()
         self.send(SYNC_ID, b"")
+        for other in self._linked:
+            other.sync()
 
     # -- receiving -----------------------------------------------------
     def _tap_arrived(self) -> None:
@@ -117,7 +130,13 @@ class CanPort:
                 handler(msg)
 
     def poll(self, timeout: float = 0.0) -> int:
-        """Dispatch every frame that has arrived; wait up to ``timeout`` for the first one."""
+        """Dispatch every frame that has arrived (here and on linked channels); wait up to ``timeout`` here."""
+        n = self._poll(timeout)
+        for other in self._linked:
+            n += other.poll(0.0)
+        return n
+
+    def _poll(self, timeout: float) -> int:
         n = 0
         if self._nowait is not None:
             nowait = self._nowait
