@@ -63,8 +63,8 @@ class LinearAxesSim(NodeGroup):
         # link's thread, applied here at the start of the next cycle, before the participant steps.
         self.inbox: deque = deque()
         self.refused_instructions: list[tuple[float, dict, str]] = []  # (t, instruction, reason)
-        # With a CAN channel of its own (jr3.bus) the JR3 hears its own SYNC there (sensor_channel);
-        # the physics still take its samples here, on the drives' SYNC.
+        # With a CAN channel of its own (jr3.bus) the JR3 hears its own SYNC there (sensor_channel)
+        # and takes its samples of the wrench the physics set last, on that SYNC.
         own_channel = j.bus is not None
         self.sensor_channel = SensorChannel(self) if own_channel else None
         super().__init__(list(self.drives) if own_channel else [*self.drives, self.jr3], period=self._period)
@@ -96,7 +96,8 @@ class LinearAxesSim(NodeGroup):
         w = self.jr3.applied_wrench
         w[self._map[0]] = -self._sign[0] * self.handle_mass[0] * a1
         w[self._map[1]] = -self._sign[1] * self.handle_mass[1] * a2
-        self.jr3.advance(dt)
+        if self.sensor_channel is None:
+            self.jr3.advance(dt)
 
     def _period(self) -> float:
         return self.drives[0].cycle_period_s
@@ -154,15 +155,18 @@ class LinearAxesSim(NodeGroup):
         w = self.jr3.applied_wrench
         w[self._map[0]] = self._sign[0] * fs[0]
         w[self._map[1]] = self._sign[1] * fs[1]
-        self.jr3.advance(dt)
+        if self.sensor_channel is None:  # else its own channel's SYNC takes the samples
+            self.jr3.advance(dt)
 
 
 class SensorChannel:
     """The JR3 on a CAN channel of its own: a simulation for that channel's host.
 
-    Its SYNC makes the board send the sample the rig's physics took at the
-    drives' SYNC (in lockstep the controller sends both SYNCs in one cycle,
-    the drives' first); its commands and timers are served here.
+    The board samples on its own clock, whatever the drives' bus does: each SYNC
+    here takes the samples of one period of the wrench the rig's physics set
+    last (in lockstep the controller sends the drives' SYNC first, so that is
+    this cycle's; in real time the other channel's thread may lag, as two buses
+    do) and answers with the latest. Its commands and timers are served here.
     """
 
     def __init__(self, sim: LinearAxesSim):
@@ -173,4 +177,6 @@ class SensorChannel:
         return self.sim.t
 
     def on_sync(self) -> None:
-        self.sim.jr3.sync_publish()
+        jr3 = self.sim.jr3
+        jr3.advance(self.sim._period())
+        jr3.sync_publish()
