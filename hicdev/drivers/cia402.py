@@ -387,7 +387,9 @@ class CiA402Drive(CanopenNode):
             if self._rx_sw != self._statusword:
                 self._set_status(self._rx_sw)
         if self._hb_timeout and not self._hb_lost:
-            self._check_silence()
+            silent = self.port.now() - self._hb.last_time  # _check_silence()'s test, inlined: every cycle
+            if silent > self._hb_timeout or silent < 0.0:
+                self._check_silence()
 
     def _set_status(self, sw: int) -> None:
         old = self._statusword

@@ -210,6 +210,10 @@ class CopleyDriveNode(CanopenSlave):
     def _on_controlword(self, cw: int) -> None:
         """Apply a controlword at once (RPDO or SDO), as a Copley drive does."""
         prev, self._controlword = self._controlword, cw
+        if cw == prev and self._state == OP_ENABLED:
+            # The command that enabled the drive, again (every cycle in the full frame set): only a
+            # controlword enters operation enabled, so repeating the last one there changes nothing.
+            return
         if self._desired != DESIRED_STATE_CANOPEN:
             return  # Copley: CiA 402 control only in desired state 30
         st = self._state

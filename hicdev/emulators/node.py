@@ -111,11 +111,24 @@ class LockstepHost(_Host):
         bus.set_handler(self._handle)
 
     def _handle(self, msg: can.Message) -> None:
-        super()._handle(msg)
-        if msg.arbitration_id == SYNC_ID:
-            now = self.sim.time()
-            for node in self.sim.nodes:
-                node.tick(now)
+        # _Host._handle with the SYNC's ticks, in one call: this runs for every frame in lockstep.
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        arb_id = msg.arbitration_id
+        sim = self.sim
+        if arb_id != SYNC_ID or msg.dlc > 1:
+            nodes = self._route.get(arb_id)
+            if nodes is None:
+                nodes = self._route[arb_id] = [n for n in sim.nodes if _accepts(n, arb_id)]
+            for node in nodes:
+                node.handle(msg)
+            if arb_id != SYNC_ID:
+                return
+        else:
+            sim.on_sync()
+        now = sim.time()
+        for node in sim.nodes:
+            node.tick(now)
 
     def close(self) -> None:
         self.bus.set_handler(None)

@@ -87,10 +87,20 @@ class CanPort:
         Counted, with its control time: a driver judges the samples in an answer by them.
         """
         self.sync_count += 1
-        self.last_sync_time = self.now()
-        self.send(SYNC_ID, b"")
-        for other in self._linked:
-            other.sync()
+        t = self.last_sync_time = self.now()
+        msg = data_frame(SYNC_ID, b"")
+        if self.taps:  # send(), with the time already read
+            if self._nowait is None:
+                self._tap_arrived()
+            for tap in self.taps:
+                tap(t, SYNC_ID, b"", False)
+        try:
+            self.bus.send(msg)
+        except can.CanError as exc:
+            raise can.CanOperationError(f"send of SYNC 0x{SYNC_ID:03X} failed: {exc}") from exc
+        if self._linked:
+            for other in self._linked:
+                other.sync()
 
     # -- receiving -----------------------------------------------------
     def _tap_arrived(self) -> None:
@@ -131,12 +141,6 @@ class CanPort:
 
     def poll(self, timeout: float = 0.0) -> int:
         """Dispatch every frame that has arrived (here and on linked channels); wait up to ``timeout`` here."""
-        n = self._poll(timeout)
-        for other in self._linked:
-            n += other.poll(0.0)
-        return n
-
-    def _poll(self, timeout: float) -> int:
         n = 0
         if self._nowait is not None:
             nowait = self._nowait
@@ -147,16 +151,19 @@ class CanPort:
                 self._dispatch(msg)
                 n += 1
                 msg = nowait()
-            return n
-        early = self._early
-        while early:
-            self._dispatch(early.popleft(), tapped=True)
-            n += 1
-        msg = self.bus.recv(0.0 if n else timeout)
-        while msg is not None:
-            self._dispatch(msg)
-            n += 1
-            msg = self.bus.recv(0.0)
+        else:
+            early = self._early
+            while early:
+                self._dispatch(early.popleft(), tapped=True)
+                n += 1
+            msg = self.bus.recv(0.0 if n else timeout)
+            while msg is not None:
+                self._dispatch(msg)
+                n += 1
+                msg = self.bus.recv(0.0)
+        if self._linked:
+            for other in self._linked:
+                n += other.poll(0.0)
         return n
 
     def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:

@@ -24,6 +24,7 @@ nothing keeps a dictionary in step every cycle.
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import Callable
 
 from hicdev.emulators.canopen.emcy import EmcyProducer
@@ -229,7 +230,7 @@ class CanopenSlave(SyncedNode):
         if cob is not None:
             rx[cob] = self._on_consumer_heartbeat
         for rp in self.pdo.rpdos:
-            rx[rp.cob] = (lambda data, rp=rp: self._on_rpdo(rp, data))
+            rx[rp.cob] = partial(self._on_rpdo, rp)
         self._rx = rx
         self.routes_changed()
 
