@@ -37,6 +37,25 @@ def test_same_bytes_as_the_in_process_recorder(tmp_path):
     assert len(r.frames.t) == 600 and r.events[0]["kind"] == "mark"
 
 
+def test_numpy_scalars_in_some_batches_give_the_same_bytes(tmp_path):
+    import numpy as np
+
+    def feed_numpy(rec):
+        ch = rec.define_channel("/x", {"a": "m", "s": ""}, "test")
+        for k in range(120):  # numpy scalars in some batches only: each batch takes its own way
+            t = k * 0.001
+            v = np.float64(k * 1e-3) if 40 <= k < 60 else k * 1e-3
+            ch.write(t, (v, np.int64(k) if k == 100 else k))
+            rec.tick(t)
+        rec.close()
+
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    feed_numpy(Recorder(a))
+    feed_numpy(BackgroundRecorder(b))
+    assert a.read_bytes() == b.read_bytes()
+    assert len(read_recording(b).channels["/x"]["t"]) == 120
+
+
 def test_unwritable_file_is_a_clear_error():
     with pytest.raises(RecordingError, match="No space left|Errno 28"):
         rec = BackgroundRecorder("/dev/full")
