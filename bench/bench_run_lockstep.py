@@ -36,7 +36,8 @@ def run_once(rig: str, seconds: float, seed: int, out: Path) -> tuple[float, flo
     """(control time, loop wall, process wall, process CPU with the recorder's, recording SHA-256)."""
     hicdev = Path(sys.executable).with_name("hicdev")
     cmd = [str(hicdev), "run", "admittance", "--rig", rig, "--lockstep", "--duration", str(seconds),
-           "--seed", str(seed), "--out", str(out), "--overwrite"]
+           "--seed", str(seed), "--out", str(out)]
+    out.unlink(missing_ok=True)  # not --overwrite: older checkouts (bench_ab.py) do not have it
     t0, c0 = time.perf_counter(), _children_cpu()
     res = subprocess.run(cmd, capture_output=True, text=True)
     wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
