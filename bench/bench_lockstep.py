@@ -35,7 +35,7 @@ def main() -> None:
         arm = ArmConfig(model="arm", delay=0.115, alpha_k=3868.0,
                         task={"task": "hold", "target": [0.0, 0.45]})
         cfg = cfg.model_copy(update={"emulator": cfg.emulator.model_copy(update={"participant": arm})})
-    walls = []
+    walls, cpus = [], []
     for i in range(args.repeat):
         out = os.path.join(tempfile.mkdtemp(), "bench.mcap") if args.record else None
         t0 = time.perf_counter()
@@ -43,13 +43,15 @@ def main() -> None:
         wall = time.perf_counter() - t0
         s = sess.loop.stats
         walls.append(wall)
+        cpus.append(s.cpu_s)
         print(f"run {i + 1}: {s.cycles} cycles, {s.sim_s:.1f} s simulated in {wall:.2f} s wall "
               f"(loop {s.wall_s:.2f} s, CPU {s.cpu_s:.2f} s) = {s.sim_s / wall:.1f}x real time"
               f"{', recorded' if out else ''}; stop: {sess.safety.stop}")
     best = min(walls)
     print(f"RESULT lockstep {args.seconds:.0f} s simulated: best {best:.2f} s wall, "
           f"median {sorted(walls)[len(walls) // 2]:.2f} s; {args.seconds / best:.1f}x real time "
-          f"(goal >= 20x){' with recording' if args.record else ''}{' with the arm' if args.arm else ''}")
+          f"(goal >= 20x){' with recording' if args.record else ''}{' with the arm' if args.arm else ''}; "
+          f"loop CPU best {min(cpus):.3f} s")
 
 
 if __name__ == "__main__":
