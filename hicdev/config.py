@@ -159,6 +159,34 @@ class RigSection(_Strict):
         return v
 
 
+class FaultConfig(_Strict):
+    """One fault of the plan injected into an emulated rig (hicdev/emulators/faults.py, docs/safety.md)."""
+
+    kind: str = Field(description="a bus kind (drop, delay, corrupt_length, corrupt_bytes, error_frames, "
+                                  "bus_off) or a device kind (reboot, drive_fault, emcy, jr3_...)")
+    device: str | None = Field(None, description="x1, x2 or jr3; none: every frame on the bus")
+    at_s: float = Field(ge=0, description="s of simulated time (the emulators' clock)")
+    duration_s: float = Field(0.0, ge=0, description="s; 0: count frames instead")
+    count: int = Field(1, ge=1, le=1_000_000)
+    delay_ms: float = Field(0.0, ge=0, le=10_000)
+    code: int | None = Field(None, ge=0, le=0xFFFF, description="EMCY code of drive_fault and emcy")
+    frames: Literal["any", "pdo", "heartbeat", "emcy", "sdo"] = "any"
+    direction: Literal["to_controller", "to_device"] = "to_controller"
+
+    @model_validator(mode="after")
+    def _known(self):
+        from hicdev.emulators.faults import KINDS, check_device
+
+        if self.kind not in KINDS:
+            raise ValueError(f"faults: kind {self.kind!r} is not one of {', '.join(KINDS)}")
+        if self.device not in (None, "x1", "x2", "jr3"):
+            raise ValueError(f"faults: device {self.device!r} is not x1, x2 or jr3")
+        check_device(self.kind, self.device)
+        if self.kind in ("drive_fault", "emcy") and self.code is None:
+            raise ValueError(f"faults: {self.kind} needs an EMCY code")
+        return self
+
+
 class RigConfig(_Strict):
     rig: RigSection
     axes: dict[str, AxisConfig]
@@ -166,6 +194,7 @@ class RigConfig(_Strict):
     limits: LimitsConfig = Field(default_factory=LimitsConfig)
     admittance: AdmittanceConfig = Field(default_factory=AdmittanceConfig)
     emulator: EmulatorConfig = Field(default_factory=EmulatorConfig)
+    faults: list[FaultConfig] = Field(default_factory=list, description="faults injected into the emulated rig")
     source: str = Field("", exclude=True)
     text: str = Field("", exclude=True)
 

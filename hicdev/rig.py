@@ -55,6 +55,11 @@ class EmulatedRig:
         except BaseException:
             self._close_listener()
             raise
+        if config.faults:  # the fault plan sits where the emulators meet the wire (docs/safety.md)
+            from hicdev.emulators.faults import install
+
+            ids = {name: config.axes[name].node_id for name in ("x1", "x2")} | {"jr3": config.jr3.node_id}
+            bus = install(self.sim, bus, config.faults, ids, config.period)
         if hub:
             self.host = LockstepHost(bus, self.sim)
         else:

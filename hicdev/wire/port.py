@@ -39,6 +39,7 @@ class CanPort:
         self._early: collections.deque[can.Message] = collections.deque()  # tapped, not yet dispatched
         self.sync_count = 0           # SYNC frames sent by sync()
         self.last_sync_time = 0.0     # control time of the last one (what a SYNC-answering node sampled)
+        self.error_frames = 0         # CAN error frames received (not dispatched, not recorded)
 
     # -- subscriptions -------------------------------------------------
     def subscribe(self, arb_id: int | None, handler: Handler) -> None:
@@ -100,6 +101,7 @@ class CanPort:
 
     def _dispatch(self, msg: can.Message, tapped: bool = False) -> None:
         if msg.is_error_frame or msg.is_remote_frame:
+            self.error_frames += msg.is_error_frame
             return
         arb_id = msg.arbitration_id
         taps = self.taps
