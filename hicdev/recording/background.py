@@ -133,6 +133,7 @@ class BackgroundRecorder:
         self._channels: dict[str, _Channel] = {}
         self._last_flush = float("-inf")
         self.closed = False
+        self._failure: str | None = None  # the child's reason, kept: a later call must not hide it
         self._expect("ok", f"cannot start the recording {path}")
 
     # -- replies from the child ------------------------------------------
@@ -150,6 +151,8 @@ class BackgroundRecorder:
         return value
 
     def _check_child(self) -> None:
+        if self._failure is not None:
+            raise RecordingError(self._failure)
         try:
             if not self._conn.poll():
                 return
@@ -157,7 +160,8 @@ class BackgroundRecorder:
         except (EOFError, OSError):
             raise RecordingError(f"recording {self.path}: the recorder process ended unexpectedly") from None
         if kind == "error":
-            raise RecordingError(f"recording {self.path}: {value}")
+            self._failure = f"recording {self.path}: {value}"
+            raise RecordingError(self._failure)
 
     def _send(self, msg) -> None:
         try:
@@ -239,6 +243,8 @@ class BackgroundRecorder:
         if self.closed:
             return
         try:
+            if self._failure is not None:  # the child already ended with its reason: say it again
+                raise RecordingError(self._failure)
             self.flush()
             self._send(("close",))
             self.child_cpu_s = self._expect("closed", f"closing the recording {self.path}", timeout=120.0)
