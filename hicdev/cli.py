@@ -583,6 +583,10 @@ from hicdev.study.cli import study as _study  # noqa: E402  (hicdev study: docs/
 
 main.add_command(_study)
 
+from hicdev.faults.command import faults as _faults  # noqa: E402  (hicdev faults: docs/safety.md)
+
+main.add_command(_faults)
+
 
 if __name__ == "__main__":
     main()

@@ -71,6 +71,9 @@ class Session:
         self.config = config
         self.lockstep = lockstep
         self.seed = config.emulator.seed
+        # Real time: control time is monotonic seconds since here; the origin is in the recording's
+        # metadata so another process can place its own events on it (hicdev faults).
+        self.t0_monotonic = None if lockstep else time.monotonic()
         publishers = self._live_publishers(live, lsl)  # first: a port in use costs no recording file
         self.recorder = recorder
         self.out: Path | None = None      # where the recording ends up
@@ -115,7 +118,7 @@ class Session:
         if lockstep:
             self.rig.port.now = lambda: 0.0
         else:
-            t0 = time.monotonic()
+            t0 = self.t0_monotonic
             self.rig.port.now = lambda: time.monotonic() - t0
         self.rig.port.taps.extend(frame_taps)
         lim = config.limits
@@ -153,6 +156,7 @@ class Session:
                     "emulated": str(cfg.rig.emulated).lower()},
             "run": {"seed": str(cfg.emulator.seed), "lockstep": str(self.lockstep).lower(),
                     "period_us": str(cfg.rig.period_us), "command": command},
+            **({"clock": {"origin_monotonic": repr(self.t0_monotonic)}} if self.t0_monotonic is not None else {}),
             "versions": software_versions(),
         }
         md.update(extra or {})
@@ -160,6 +164,8 @@ class Session:
 
     def _event(self, t: float, kind: str, fields: dict) -> None:
         if self.recorder is not None:
+            if self.t0_monotonic is not None:  # real time: the wall clock too (control time skips overruns)
+                fields = {**fields, "monotonic": time.monotonic()}
             self.recorder.event(t, kind, **{k: v for k, v in fields.items()})
 
     def event(self, kind: str, **fields) -> None:
@@ -177,14 +183,18 @@ class Session:
         beat_id, beat_every = 0x700 + rig.master_node_id, rig.master_heartbeat_ms * 1e-3
         next_beat = [None]
         tick = self.recorder.tick if self.recorder is not None else None
+        # The drives watch the controller's heartbeat on their own clock: simulated time in lockstep,
+        # the wall in real time. Control time lags the wall when a starved loop skips deadlines, so in
+        # real time the heartbeat goes by the wall clock (on control time a starved loop fell silent).
+        wall = None if self.lockstep else time.monotonic
 
         def on_cycle_end(t: float) -> None:
             if self._partial is not None:  # the first cycle ran: the recording takes its name
                 self._commit_recording()
-            # The controller's heartbeat (NMT operational), on control time; the drives watch it.
-            if next_beat[0] is None or t >= next_beat[0]:
+            now = t if wall is None else wall()
+            if next_beat[0] is None or now >= next_beat[0]:
                 port.send(beat_id, b"\x05")
-                next_beat[0] = t + beat_every
+                next_beat[0] = now + beat_every
             if tick is not None:
                 tick(t)
             if on_cycle is not None:

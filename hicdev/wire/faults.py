@@ -150,6 +150,7 @@ class FaultyBus:
         for f in self.faults:
             if not f.started and now >= f.at_s:
                 self._start(f, now)
+        for f in self.faults:
             if f.kind == "error_frames" or not f.active(now):
                 continue
             if f.kind == "bus_off":

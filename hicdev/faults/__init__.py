@@ -1,0 +1,1 @@
+"""The fault catalog (catalog.toml) and its runner: `hicdev faults` (docs/safety.md)."""
