@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-vcan bench clean
+.PHONY: demo test test-vcan test-soak bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -rfE
+
+# the 2-minute soak under load (issue 16; tests/test_faults_soak.py runs 15 s in make test)
+test-soak: $(STAMP)
+	HICDEV_SOAK_MINUTES=2 HICDEV_SOAK_STRICT=1 $(PY) -m pytest -q -rfE tests/test_faults_soak.py
 
 test-vcan: $(STAMP)
 	bash tools/vcan/test-vcan.sh

@@ -61,6 +61,9 @@ class LockstepClock:
         return {}
 
 
+HIST_BINS = 100_000  # period errors kept to the microsecond up to 100 ms
+
+
 class RealTimeClock:
     lockstep = False
 
@@ -68,7 +71,11 @@ class RealTimeClock:
         self.period = period
         self.spin = spin
         self.fifo_priority = fifo_priority
+        # The last ``capacity`` period errors (a ring: a long session's memory does not grow, and no
+        # cycle pays for copying a doubled array); the whole run's statistics come from a histogram.
         self.errors = np.zeros(capacity or 1 << 16)
+        self.hist = np.zeros(HIST_BINS + 1, np.int64)  # 1 us bins; the last one holds everything beyond
+        self.max_error = 0.0
         self.n = 0
         self.overruns = 0
         self.t0 = 0.0
@@ -107,9 +114,11 @@ class RealTimeClock:
             missed = int(err / self.period)
             self.t0 += missed * self.period
             self.overruns += missed
-        if self.n >= len(self.errors):
-            self.errors = np.concatenate([self.errors, np.zeros(len(self.errors))])
-        self.errors[self.n] = err
+        self.errors[self.n % len(self.errors)] = err
+        us = int(err * 1e6)
+        self.hist[us if us < HIST_BINS else HIST_BINS] += 1
+        if err > self.max_error:
+            self.max_error = err
         if self.n == 0:
             self.t_first = now
         self.t_last = now
@@ -120,16 +129,20 @@ class RealTimeClock:
         # Answers must be in before most of the period is gone.
         return time.monotonic() + 0.7 * self.period
 
+    def percentile_us(self, q: float) -> float:
+        """The q-th percentile of the period error over the whole run, to the microsecond (bin floor)."""
+        cum = np.cumsum(self.hist)
+        return float(np.searchsorted(cum, q / 100.0 * cum[-1]))
+
     def stats(self) -> dict:
-        e = np.abs(self.errors[: self.n])
-        if not len(e):
+        if not self.n:
             return {"cycles": 0}
         span = self.t_last - self.t_first
         return {
             "cycles": self.n,
-            "p50_error_us": float(np.percentile(e, 50) * 1e6),
-            "p99_error_us": float(np.percentile(e, 99) * 1e6),
-            "max_error_us": float(e.max() * 1e6),
+            "p50_error_us": self.percentile_us(50),
+            "p99_error_us": self.percentile_us(99),
+            "max_error_us": self.max_error * 1e6,
             "overruns": self.overruns,
             "achieved_rate_hz": (self.n - 1) / span if span > 0 else 0.0,
         }

@@ -81,6 +81,8 @@ def run_process_fault(entry: dict, rig_file: Path, workdir: Path):
                             "this machine; the control loop, the drivers and the emulators time themselves on "
                             "CLOCK_MONOTONIC (time.monotonic, time.perf_counter), which does not jump")
         return row
+    if kind == "sigkill":
+        return run_sigkill(row, rig_file, workdir)
     cfg = load_rig(rig_file)
     nodes = [cfg.axes[n].node_id for n in ("x1", "x2")]
     out = workdir / f"{kind}.mcap"
@@ -180,12 +182,6 @@ def run_process_fault(entry: dict, rig_file: Path, workdir: Path):
         if not overruns or overruns < 40:
             row.problems.append(f"{overruns} overruns counted for a 50 ms stall")
         row.overruns = overruns
-    elif kind == "sigkill":
-        row.lost_ms = _ms(max(0.0, t_inj - last))  # an upper bound, as above
-        row.outcome = "recording finished by the recorder" if not rec.truncated else "recording truncated"
-        row.problems.append("the drives braking by themselves is not observed here: the emulated drives run in "
-                            "the killed process (tests/test_safety.py::test_drives_brake_by_themselves_when_the_"
-                            "controller_goes_silent covers it in one process)")
     _check_no_children(row)
     if recorder is not None and _alive(recorder):
         row.problems.append(f"the recorder process {recorder} outlived the session")
@@ -225,3 +221,135 @@ def _check_states(row, states, t_inj, stop, cfg) -> None:
                 row.problems.append(f"drive {node} powered at t = {late[0]:.3f} s, after its ramp")
             if seq and seq[-1][1] in POWERED:
                 row.problems.append(f"drive {node}'s last recorded state is {seq[-1][1]}")
+
+
+# -- SIGKILL: the controller in one process, the emulated rig in another ---------------------------------
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _listening(port: int, proc: subprocess.Popen, timeout: float = 15.0) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"python-can-remote server exited with {proc.returncode}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise RuntimeError(f"python-can-remote server did not listen on port {port}")
+
+
+def _client_rig(rig_file: Path, workdir: Path, url: str) -> Path:
+    """The same rig file as a client: no emulators here (they run in `hicdev emulate`), the bus shared."""
+    text = Path(rig_file).read_text()
+    if "emulated = true" not in text:
+        raise RuntimeError(f"{rig_file}: expected 'emulated = true' to turn into a client rig")
+    client = workdir / "client.toml"
+    client.write_text(text.replace("emulated = true", "emulated = false\nemulator_peer = true"))
+    return client
+
+
+def run_sigkill(row, rig_file: Path, workdir: Path):
+    """SIGKILL the controller; the drives in the other process must brake by themselves on its heartbeat.
+
+    Three processes on python-can-remote (a virtual bus behind a websocket): the server,
+    `hicdev emulate` (the drives, real time) and `hicdev run` (the controller), plus this
+    runner as an observer on the same bus. After the kill the observer sends SYNC at the
+    period, which only keeps the emulated drives' physics going (a real drive's own loop
+    never stops), and reads each drive's statusword (0x6041) by SDO when its ramp is over.
+    """
+    from hicdev.config import load_rig
+    from hicdev.drivers.canopen import SdoClient
+    from hicdev.faults.runner import _check_no_children, _ms
+    from hicdev.recording.reader import read_recording
+    from hicdev.wire.bus import open_bus
+    from hicdev.wire.port import CanPort
+
+    cfg = load_rig(rig_file)
+    nodes = [cfg.axes[n].node_id for n in ("x1", "x2")]
+    port_no = _free_port()
+    url = f"remote:ws://127.0.0.1:{port_no}/"
+    out = workdir / "sigkill.mcap"
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    procs = []
+    observer = None
+    recorder = None
+    try:
+        server = subprocess.Popen([sys.executable, "-m", "can_remote", "--interface=virtual", "--channel=0",
+                                   f"--port={port_no}"], **quiet)
+        procs.append(server)
+        _listening(port_no, server)
+        emulator = subprocess.Popen([*HICDEV, "emulate", "linear-axes", "--rig", str(rig_file), "--bus", url], **quiet)
+        procs.append(emulator)
+        observer = CanPort(open_bus(url))
+        emcy_at: dict[int, float] = {}
+        for n in nodes:
+            observer.subscribe(0x80 + n, lambda m, n=n: emcy_at.setdefault(n, time.monotonic())
+                               if bytes(m.data[:2]) == b"\x30\x81" else None)
+        observer.wait_until(lambda: False, 1.5)  # the emulator starts
+        controller = subprocess.Popen([*HICDEV, "run", "admittance", "--rig", str(_client_rig(rig_file, workdir, url)),
+                                       "--bus", url, "--duration", "10", "--out", str(out)], **quiet)
+        procs.append(controller)
+        if not _wait_for(out, controller, 30.0):
+            raise RuntimeError(f"hicdev run did not start recording: {controller.communicate(timeout=30)[1][-400:]}")
+        recorder = _recorder_pid(controller.pid)
+        observer.wait_until(lambda: False, FAULT_AFTER)
+        t_kill = time.monotonic()
+        controller.send_signal(signal.SIGKILL)
+        controller.wait(10)
+        # The drives' own clock: SYNC at the rig's period, while their watch and their ramp run.
+        period = cfg.period
+        t_next = time.monotonic()
+        end = t_kill + (row.deadline_ms or 0) * 1e-3 + 0.6
+        # On, until every drive's EMCY is in (a loaded machine delays the relay; lateness is judged below).
+        while time.monotonic() < end or (len(emcy_at) < len(nodes) and time.monotonic() < end + 3.0):
+            t_next += period
+            observer.sync()
+            observer.poll(0.0)
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        states = {}
+        for n in nodes:
+            sw = int.from_bytes(SdoClient(observer, n, timeout=1.0).upload(0x6041, 0)[:2], "little")
+            states[n] = _state(sw)
+    finally:
+        if observer is not None:
+            observer.close()
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    if recorder is not None:  # not our child: it finishes the file after the controller is gone, then ends
+        deadline = time.monotonic() + 10
+        while _alive(recorder) and time.monotonic() < deadline:
+            time.sleep(0.02)
+    late = [n for n in nodes if n not in emcy_at]
+    if late:
+        row.outcome = f"no heartbeat EMCY from drive {late[0]}"
+    else:
+        row.detected_ms = _ms(max(emcy_at.values()) - t_kill)
+        braked = all(s == "SWITCH ON DISABLED" for s in states.values())
+        row.outcome = "drives brake by themselves" if braked else f"drive states {states}"
+    rec = read_recording(out) if out.exists() else None
+    if rec is None or rec.truncated or not len(rec.channels.get("/axes", {}).get("t", [])):
+        row.problems.append("the recording was not finished by the recorder process")
+    else:
+        origin = float(rec.metadata.get("clock", {}).get("origin_monotonic", "nan"))
+        row.lost_ms = _ms(max(0.0, t_kill - origin - float(rec.channels["/axes"]["t"][-1])))  # an upper bound
+    if row.detected_ms is not None and row.deadline_ms is not None and row.detected_ms > row.deadline_ms:
+        row.problems.append(f"the drives braked {row.detected_ms} ms after the kill, deadline {row.deadline_ms} ms")
+    _check_no_children(row)
+    if recorder is not None and _alive(recorder):
+        row.problems.append(f"the recorder process {recorder} outlived the session")
+    return row

@@ -45,6 +45,7 @@ class Row:
     lost_ms: float | None = None
     problems: list[str] = field(default_factory=list)
     off_by_ms: float | None = None  # drives out of OPERATION ENABLED by then (default: the deadline)
+    device: str | None = None       # the device the fault is injected into (None: the whole bus)
 
     @property
     def ok(self) -> bool:
@@ -90,7 +91,7 @@ def run_rig_row(entry: dict, base, workdir: Path) -> Row:
     from hicdev.session import Session
 
     row = Row(entry["name"], entry["layer"], entry.get("deadline_ms"), entry["expected"],
-              off_by_ms=entry.get("off_by_ms"))
+              off_by_ms=entry.get("off_by_ms"), device=entry["inject"].get("device"))
     inject = {"at_s": INJECT_AT, **entry["inject"]}
     cfg = base.model_copy(update={"faults": [FaultConfig(**inject)]})
     lockstep = entry["mode"] == "lockstep"
@@ -173,8 +174,9 @@ def _judge_rig_row(row: Row, rows, events, stop, cfg, ramp_timeout: float) -> No
         row.stop_message = stop.message
     elif k_det is None:
         row.outcome = "unnoticed"
-    elif any(e.kind == "frame_gap" and e.time >= t_inj - 1e-9 for e in events):
-        row.outcome = "resynchronised"
+    elif row.device in (None, "jr3") and any(e.kind == "frame_gap" and e.device == "jr3" and e.time >= t_inj - 1e-9
+                                             for e in events):
+        row.outcome = "resynchronised"  # the JR3's frame counter jumped and the stream went on
     else:
         row.outcome = "recorded and continued"
     if row.deadline_ms is not None and row.detected_ms is not None and row.detected_ms > row.deadline_ms + 1e-6:
