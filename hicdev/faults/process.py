@@ -182,6 +182,8 @@ def run_process_fault(entry: dict, rig_file: Path, workdir: Path):
         if not overruns or overruns < 40:
             row.problems.append(f"{overruns} overruns counted for a 50 ms stall")
         row.overruns = overruns
+    if row.detected_ms is not None and row.deadline_ms is not None and row.detected_ms > row.deadline_ms:
+        row.problems.append(f"detected {row.detected_ms} ms after the fault, deadline {row.deadline_ms} ms")
     _check_no_children(row)
     if recorder is not None and _alive(recorder):
         row.problems.append(f"the recorder process {recorder} outlived the session")
