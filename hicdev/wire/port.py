@@ -40,6 +40,7 @@ class CanPort:
         self._linked: list[CanPort] = []  # other channels of the rig, driven with this one (link())
         self.sync_count = 0           # SYNC frames sent by sync()
         self.last_sync_time = 0.0     # control time of the last one (what a SYNC-answering node sampled)
+        self.error_frames = 0         # CAN error frames received (not dispatched, not recorded)
 
     def link(self, other: "CanPort") -> None:
         """Drive another CAN channel of the same rig with this port.
@@ -123,6 +124,7 @@ class CanPort:
 
     def _dispatch(self, msg: can.Message, tapped: bool = False) -> None:
         if msg.is_error_frame or msg.is_remote_frame:
+            self.error_frames += msg.is_error_frame
             return
         arb_id = msg.arbitration_id
         taps = self.taps
