@@ -1,15 +1,17 @@
-"""The pure virtual spring of eq. 5.15 between two emulated wrist handles, over the lockstep bus.
+"""The virtual coupling of eq. 5.15 between two emulated wrist handles over the lockstep bus: pure spring
+and with the delay-compensating damper (hicdev/controllers/virtual_coupling.py), at two stiffnesses.
 
     .venv/bin/python bench/bench_coupling_stability.py [--seconds 20] [--stiffness 17.2 34.4]
 
 Two handles (I/O module + encoder counter each) on one lockstep bus, a passive
 hand at each (inertia 0.0037, wrist 2.0 Nm/rad, damping 0.02 Nm s/rad
 assumed), hand 1 pushing 1 N m for 2 s; each 1 ms cycle the controller reads
-both encoders and sends tau = k_VC (theta_other - theta) through the I/O
-modules (torque limit 5 N m). Prints, per stiffness, the largest |theta_1 -
-theta_2| (rad, true angles) in each 2 s window after the push, and the wall
-time. A growing column is a growing oscillation. Numbers, not a test: the
-acceptance of issue 10 asks for decay at 17.2 and 34.4 N m/rad.
+both encoders and sends the coupling torque through the I/O modules (torque
+limit 5 N m), once with b_VC = 0 (the thesis's law) and once with the default
+b_VC = k_VC (T + 1/(2 pi f_c)). Prints, per run, the largest |theta_1 -
+theta_2| (rad, true angles) in each 2 s window (the first holds the push), and
+the wall time. A growing column is a growing oscillation. Numbers, not a
+test: tests/test_virtual_coupling.py checks the decay.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from hicdev.controllers.virtual_coupling import VirtualCoupling
+from hicdev.controllers.virtual_coupling import VirtualCoupling, compensating_damping
 from hicdev.drivers.cia401 import Cia401IoModule
 from hicdev.drivers.cia406 import Cia406Encoder
 from hicdev.drivers.wrist_actuator import AmplifierActuator
@@ -31,7 +33,7 @@ from hicdev.wire.port import CanPort
 NODES = ((21, 22), (23, 24))
 
 
-def run(stiffness: float, seconds: float, channel: str) -> tuple[list[float], float]:
+def run(stiffness: float, damping: float | None, seconds: float, channel: str) -> tuple[list[float], float]:
     hands = (PassiveWrist(push=1.0, push_start=0.0, push_duration=2.0), PassiveWrist())
     sims = [WristHandleSim(io, enc, seed=k, participant=h) for k, ((io, enc), h) in enumerate(zip(NODES, hands))]
     hosts = [LockstepHost(open_bus(f"virtual:{channel}", lockstep=True), sim) for sim in sims]
@@ -50,7 +52,7 @@ def run(stiffness: float, seconds: float, channel: str) -> tuple[list[float], fl
             act.enable()
             encs.append(enc)
             acts.append(act)
-        coupling = VirtualCoupling(stiffness, torque_limit=5.0)
+        coupling = VirtualCoupling(stiffness, torque_limit=5.0, damping=damping)
         windows = [0.0] * int(seconds // 2)
         t0 = time.perf_counter()
         for n in range(int(seconds * 1000)):
@@ -80,10 +82,12 @@ def main() -> None:
     ap.add_argument("--stiffness", type=float, nargs="+", default=[17.2, 34.4])
     args = ap.parse_args()
     for k, stiffness in enumerate(args.stiffness):
-        windows, wall = run(stiffness, args.seconds, f"coupling-bench-{k}")
-        cols = " ".join(f"{x:.1e}" for x in windows)
-        print(f"k_VC {stiffness:5.1f} N m/rad: max |dtheta| per 2 s window: {cols}   "
-              f"({args.seconds:g} s in {wall:.1f} s wall, {args.seconds / wall:.1f}x real time)")
+        for damping in (0.0, None):
+            b = compensating_damping(stiffness, 0.001) if damping is None else damping
+            windows, wall = run(stiffness, damping, args.seconds, f"coupling-bench-{k}-{b}")
+            cols = " ".join(f"{x:.1e}" for x in windows)
+            print(f"k_VC {stiffness:5.1f} N m/rad, b_VC {b:.4f} N m s/rad: max |dtheta| per 2 s window: {cols}   "
+                  f"({args.seconds:g} s in {wall:.1f} s wall)")
 
 
 if __name__ == "__main__":

@@ -206,6 +206,128 @@ class RigConfig(_Strict):
         return self.model_copy(update={"rig": self.rig.model_copy(update={"bus": bus})})
 
 
+# -- the dual wrist rig (thesis 5.4.1; docs/wrist-rig.md) --------------------------------------------
+
+class WristHandleConfig(_Strict):
+    io_node_id: int = Field(ge=1, le=127, description="the CiA 401 I/O module (amplifier, torque sensor)")
+    encoder_node_id: int = Field(ge=1, le=127, description="the CiA 406 counter module of the encoder")
+    direction: Literal[1, -1] = Field(1, description="-1: the encoder counts the other way (0x6000 bit 0)")
+
+
+class WristHardwareConfig(_Strict):
+    torque_constant: float = Field(0.75, gt=0, description="N m/A (assumed: 15 N m peak / 20 A)")
+    peak_current: float = Field(20.0, gt=0, description="A at +10 V current command (assumed)")
+    sensor_capacity: float = Field(11.29, gt=0, description="N m at +10 V, TRT-100 100 lb-in (thesis 5.4.1)")
+    counts_per_rev: int = Field(20000, gt=0, description="x4 counts per revolution (5000 cpr Hengstler RI 58-O)")
+
+
+class WristLimitsConfig(_Strict):
+    angle_range: tuple[float, float] = Field((-1.0, 1.0), description="rad; a handle beyond stops the rig")
+    torque_limit: float = Field(5.0, gt=0, description="N m; no current command beyond this torque")
+    max_measured_torque: float = Field(10.0, gt=0, description="N m; a torque reading beyond this (or at the "
+                                                               "sensor's capacity) stops the rig")
+
+    @field_validator("angle_range")
+    @classmethod
+    def _ordered(cls, v):
+        if not v[0] < 0 < v[1]:
+            raise ValueError(f"the angle range must be [low, high] with low < 0 < high (0 is the zero at "
+                             f"bring-up), got [{v[0]}, {v[1]}]")
+        return v
+
+
+class CouplingConfig(_Strict):
+    stiffness: float = Field(17.2, ge=0, description="k_VC, N m/rad (thesis eq. 5.15)")
+    damping: float | None = Field(None, ge=0, description="b_VC, N m s/rad; default k_VC (T + 1/(2 pi 2 kHz)), "
+                                                          "which cancels the loop's delay")
+    coupled: bool = Field(True, description="false: solo, no torque between the handles")
+
+
+class PassiveWristConfig(_Strict):
+    model: Literal["passive"] = "passive"
+    stiffness: float = Field(2.0, ge=0, description="N m/rad (thesis 5.5.1)")
+    damping: float = Field(0.02, ge=0, description="N m s/rad (assumed)")
+    inertia: float = Field(0.0037, ge=0, description="kg m^2, the hand (0.005 with the manipulandum)")
+    push: float = Field(0.0, description="N m the hand applies")
+    push_start: float = Field(0.0, ge=0, description="s")
+    push_duration: float = Field(float("inf"), ge=0, description="s")
+
+
+class WristEmulatorConfig(_Strict):
+    seed: int = 0
+    sensor_noise: float = Field(0.01, ge=0, description="N m, std of the TRT-100's noise (assumed)")
+    participants: dict[str, PassiveWristConfig] = Field(
+        default_factory=dict, description="h1, h2: the hand at each handle (left out: a relaxed passive hand)")
+
+    def participant(self, handle: str) -> PassiveWristConfig:
+        return self.participants.get(handle, PassiveWristConfig())
+    ground_truth: bool = True
+
+
+class WristRigSection(_Strict):
+    name: str
+    kind: Literal["wrist-dyad"]
+    bus: str
+    emulated: bool = Field(False, description="start the emulators in this process on this bus")
+    emulator_peer: bool = Field(False, description="the bus is served by hicdev emulate wrist-dyad in another "
+                                                   "process, not by the real rig: lockstep is allowed")
+    period_us: int = Field(1000, ge=250, le=20000, description="control cycle (SYNC) period")
+    heartbeat_ms: int = Field(100, ge=10, le=10000, description="the modules' heartbeat")
+    master_node_id: int = Field(127, ge=1, le=127, description="the controller's own heartbeat node id")
+    master_heartbeat_ms: int = Field(20, ge=5, le=10000, description="how often the controller's heartbeat goes out")
+    master_timeout_ms: int = Field(100, ge=10, le=65535, description="the I/O modules switch their outputs off "
+                                                                     "after this much controller silence (0x1016)")
+
+    @field_validator("bus")
+    @classmethod
+    def _bus(cls, v):
+        return RigSection._bus(v)
+
+
+class WristDyadConfig(_Strict):
+    rig: WristRigSection
+    handles: dict[str, WristHandleConfig]
+    hardware: WristHardwareConfig = Field(default_factory=WristHardwareConfig)
+    limits: WristLimitsConfig = Field(default_factory=WristLimitsConfig)
+    coupling: CouplingConfig = Field(default_factory=CouplingConfig)
+    emulator: WristEmulatorConfig = Field(default_factory=WristEmulatorConfig)
+    source: str = Field("", exclude=True)
+    text: str = Field("", exclude=True)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if sorted(self.handles) != ["h1", "h2"]:
+            raise ValueError(f"handles must be exactly h1 and h2, got {sorted(self.handles)}")
+        if set(self.emulator.participants) - {"h1", "h2"}:
+            raise ValueError(f"emulator.participants are h1 and h2 (a relaxed passive hand where left out), got "
+                             f"{sorted(self.emulator.participants)}")
+        ids = [i for h in self.handles.values() for i in (h.io_node_id, h.encoder_node_id)] + [self.rig.master_node_id]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"handles: node ids must differ from each other and from rig.master_node_id: {ids}")
+        if self.rig.master_timeout_ms < 2 * self.rig.master_heartbeat_ms:
+            raise ValueError("rig.master_timeout_ms must be at least twice rig.master_heartbeat_ms")
+        peak = self.hardware.torque_constant * self.hardware.peak_current
+        if self.limits.torque_limit > peak:
+            raise ValueError(f"limits.torque_limit: {self.limits.torque_limit} N m is beyond the peak current's "
+                             f"{peak:g} N m")
+        if self.limits.max_measured_torque >= self.hardware.sensor_capacity:
+            raise ValueError(f"limits.max_measured_torque: {self.limits.max_measured_torque} N m must be below "
+                             f"the sensor's capacity {self.hardware.sensor_capacity} N m (a saturated reading "
+                             "is no reading)")
+        return self
+
+    @property
+    def period(self) -> float:
+        return self.rig.period_us * 1e-6
+
+    def with_bus(self, bus: str) -> "WristDyadConfig":
+        try:
+            parse_bus(bus)
+        except BusError as exc:
+            raise ConfigError(f"--bus: {exc}") from None
+        return self.model_copy(update={"rig": self.rig.model_copy(update={"bus": bus})})
+
+
 def _known_keys(model: type[BaseModel] | None, loc: tuple) -> list[str]:
     """The field names a model accepts at ``loc`` (for "did you mean"); [] when unknown."""
     import typing
@@ -281,8 +403,36 @@ def read_text(path: str | Path, what: str) -> str:
         raise ConfigError(f"{path}: cannot read {what}: {exc.strerror}") from None
 
 
+def rig_kind(text: str) -> str:
+    """The ``[rig] kind`` of a rig file's text ("linear-axes" if absent or unreadable: its parser says why)."""
+    try:
+        kind = tomllib.loads(text).get("rig", {}).get("kind", "linear-axes")
+    except (tomllib.TOMLDecodeError, AttributeError):
+        return "linear-axes"
+    return kind if isinstance(kind, str) else "linear-axes"
+
+
 def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
+    if rig_kind(text) == "wrist-dyad":
+        raise ConfigError(f"{source}: rig.kind: a wrist-dyad rig, not a linear-axes one; it runs with "
+                          "'hicdev run coupling' and 'hicdev emulate wrist-dyad'")
     return parse_toml(text, source, RigConfig)
+
+
+def parse_wrist_rig(text: str, source: str = "<rig>") -> WristDyadConfig:
+    return parse_toml(text, source, WristDyadConfig, tags=("passive",))
+
+
+def load_wrist_rig(path: str | Path) -> WristDyadConfig:
+    return parse_wrist_rig(read_text(path, "rig file"), str(path))
+
+
+def load_any_rig(path: str | Path) -> RigConfig | WristDyadConfig:
+    """A rig file of either kind."""
+    text = read_text(path, "rig file")
+    if rig_kind(text) == "wrist-dyad":
+        return parse_wrist_rig(text, str(path))
+    return parse_rig(text, str(path))
 
 
 def load_rig(path: str | Path) -> RigConfig:

@@ -60,7 +60,8 @@ class Session:
     def __init__(self, config: RigConfig, *, lockstep: bool = True, seed: int | None = None,
                  out: str | Path | None = None, participant=None, command: str = "",
                  fifo_priority: int = 0, extra_metadata: dict | None = None, recorder=None,
-                 background_recorder: bool = True, live=None, lsl: bool = False):
+                 background_recorder: bool = True, live=None, lsl: bool = False, rig_factory=None,
+                 safety_factory=None):
         if lockstep and not (config.rig.emulated or config.rig.emulator_peer):
             # Lockstep sends SYNC as fast as answers come: never at real drives.
             raise ConfigError(f"{config.source or '<rig>'}: rig.emulated: lockstep runs need an emulated rig "
@@ -105,7 +106,8 @@ class Session:
             self.recorder = self.live = LiveTee(self.recorder, publishers)
             frame_taps.append(self.live.frame)
         try:
-            self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
+            # Another rig kind brings its own rig and supervisor (hicdev/coupling_session.py: the wrist dyad).
+            self.rig = (rig_factory or LinearAxesRig)(config, lockstep=lockstep, participant=participant)
         except BaseException:
             if self.recorder is not None:  # no rig, no recording: leave no writer process behind
                 self._discard_recording()
@@ -118,9 +120,12 @@ class Session:
             t0 = time.monotonic()
             self.rig.port.now = lambda: time.monotonic() - t0
         self.rig.port.taps.extend(frame_taps)
-        lim = config.limits
-        self.safety = SafetySupervisor(self.rig.axes, lim.workspace, lim.max_force, lim.max_velocity,
-                                       on_event=self._event)
+        if safety_factory is not None:
+            self.safety = safety_factory(self.rig, self._event)
+        else:
+            lim = config.limits
+            self.safety = SafetySupervisor(self.rig.axes, lim.workspace, lim.max_force, lim.max_velocity,
+                                           on_event=self._event)
         self.rig.event_sinks.append(self.safety.device_event)
         period = config.period
         self.clock = LockstepClock(period) if lockstep else RealTimeClock(period, fifo_priority=fifo_priority)

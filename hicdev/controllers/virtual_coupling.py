@@ -1,38 +1,85 @@
-"""Virtual coupling of two wrist handles (thesis eq. 5.15): a virtual spring between the angles.
+"""Virtual coupling of two wrist handles (thesis eq. 5.15), rendered stably through a sampled loop.
 
-    tau_1 = k_VC (theta_2 - theta_1),   tau_2 = k_VC (theta_1 - theta_2)
+    d_k    = theta_2,k - theta_1,k                         (the angles read at SYNC k)
+    tau_1  = k_VC d_k + b_VC (d_k - d_k-1) / T,   tau_2 = -tau_1
 
 each clipped to the rig's torque limit; uncoupled (solo trials) both are 0.
+The spring is eq. 5.15; the damper b_VC is this project's addition, and the
+only one: at b_VC = 0 the law is the thesis's.
 
-Only the spring of eq. 5.15, not yet stable at twice the thesis's stiffness
-on the emulated rig: rendered through a 1 kHz loop (angle read at SYNC,
-torque applied over the next period) it adds negative damping of roughly
-k_VC x delay, which passive hands of 0.02 Nm s/rad (assumed) do not outweigh
-at 34.4 Nm/rad. ``bench/bench_coupling_stability.py`` (hand 1 pushes 1 Nm for
-2 s, 20 s, torque limit 5 Nm) printed max |theta_1 - theta_2| per 2 s window:
-at 17.2 Nm/rad 5.4e-2 ... 3.5e-4 rad (decays to a one-count limit cycle), at
-34.4 Nm/rad 5.6e-2, 9.8e-2, 2.1e-1, then 2.2e-1 rad (grows to a limit cycle
-at the torque limit). A damper (or a delay-compensated spring) belongs here.
+Why the damper (docs/wrist-rig.md, "Virtual coupling", has the numbers).
+Relative to each other the two handles are one mass J/2 on the spring k_VC
+with damping b/2 (J = 0.005 kg m^2 hand and manipulandum, b = 0.021 N m s/rad
+wrist and bearing, per handle). The rendered spring acts T_d late: the angle
+is sampled at SYNC, the command held over the next period (zero-order hold:
+T/2 on average), the RPDO reaches the module up to half a period after the
+sample on a real-time loop, the current loop lags 1/(2 pi f_c) (80 us at an
+assumed 2 kHz). A late spring is a spring minus a damper of k_VC T_d: the
+relative mode grows once k_VC T_d > b/2. With T_d = T/2 (lockstep) that is
+k_VC > 21 N m/rad: 17.2 decays, 34.4 limit-cycles at the torque limit,
+which is what the plain spring did on the emulated rig (Colgate & Schenkel
+1997 give the same bound, b > K T / 2, for a sampled wall).
+
+The damper cancels that: b_VC = k_VC T_d with the worst-case delay
+T_d = T + 1/(2 pi f_c) (the default ``damping``). It acts on the backward
+difference of the angles read, which itself lags T/2, so at the coupled mode
+(about 19 Hz at 34.4 N m/rad) it is 99 % a damper; the net damping of the
+relative mode is then at least b/2 > 0 whatever the delay between T/2 and
+T_d, i.e. the coupling no longer feeds energy into the pair. The sensor
+filters do not enter: the coupling reads only the encoders. Quantisation: one
+count per period (2 pi / 20 000 rad in 1 ms) is 0.31 rad/s in the estimate,
+b_VC x 0.31 = 0.012 N m at 34.4 N m/rad, RMS about 0.005 N m (below the
+TRT-100's noise); no filter, since a filter's lag would be delay the damper
+must cover again. Strict passivity against any passive hand up to the Nyquist
+frequency (Colgate: b > K T/2 + |B| with b the handle's own bearing damping
+alone) is out of reach at either stiffness with a 0.001 N m s/rad bearing;
+the claim here is the weaker, measured one: the pair's energy decays.
 """
 
 from __future__ import annotations
 
 import math
 
+CURRENT_LOOP_HZ = 2000.0  # the amplifier's current loop (assumed, docs/devices.md "Wrist rig")
+
+
+def compensating_damping(stiffness: float, period: float, current_loop_hz: float = CURRENT_LOOP_HZ) -> float:
+    """b_VC = k_VC T_d, T_d = one period + the current loop's time constant (N m s/rad)."""
+    return stiffness * (period + 1.0 / (2.0 * math.pi * current_loop_hz))
+
 
 class VirtualCoupling:
-    def __init__(self, stiffness: float, torque_limit: float, coupled: bool = True):
+    """Spring ``stiffness`` (N m/rad) and damper ``damping`` (N m s/rad; None: :func:`compensating_damping`)."""
+
+    def __init__(self, stiffness: float, torque_limit: float, coupled: bool = True, period: float = 0.001,
+                 damping: float | None = None):
         if not (stiffness >= 0 and math.isfinite(stiffness)):
             raise ValueError(f"virtual spring stiffness must be a finite number >= 0 N m/rad, got {stiffness!r}")
         if not torque_limit > 0:
             raise ValueError(f"torque limit must be > 0 N m, got {torque_limit!r}")
+        if not period > 0:
+            raise ValueError(f"control period must be > 0 s, got {period!r}")
+        if damping is None:
+            damping = compensating_damping(stiffness, period)
+        if not (damping >= 0 and math.isfinite(damping)):
+            raise ValueError(f"virtual damping must be a finite number >= 0 N m s/rad, got {damping!r}")
         self.stiffness, self.torque_limit, self.coupled = float(stiffness), float(torque_limit), coupled
+        self.period, self.damping = float(period), float(damping)
+        self._last: float | None = None  # the last cycle's angle difference
+
+    def reset(self) -> None:
+        """Forget the last angles (the next cycle's damper term is 0): after a stop, or a new trial."""
+        self._last = None
 
     def torques(self, angle_1: float, angle_2: float) -> tuple[float, float]:
-        """The torques (N m) on handles 1 and 2 for the angles (rad) read this cycle."""
+        """The torques (N m) on handles 1 and 2 for the angles (rad) read this cycle (call once a cycle)."""
+        d = angle_2 - angle_1
+        last, self._last = self._last, d
         if not self.coupled:
             return 0.0, 0.0
+        tau = self.stiffness * d
+        if last is not None:
+            tau += self.damping * (d - last) / self.period
         lim = self.torque_limit
-        tau = self.stiffness * (angle_2 - angle_1)
         tau = -lim if tau < -lim else lim if tau > lim else tau
         return tau, -tau

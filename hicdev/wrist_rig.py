@@ -1,0 +1,157 @@
+"""The composition root of the dual wrist rig: a wrist-dyad rig file becomes a bus, drivers, emulators.
+
+As :mod:`hicdev.rig` does for the linear axes: :class:`EmulatedWristDyad` serves
+the two handles' emulated nodes on a bus (in-process lockstep, or a thread);
+:class:`WristDyadRig` is the controller's side, the drivers of both handles on
+one port (each handle: a CiA 406 encoder, a CiA 401 I/O module and the
+amplifier actuator on it), talking to whatever answers: those emulators, an
+emulator in another process (``hicdev emulate wrist-dyad``) or the real rig.
+"""
+
+from __future__ import annotations
+
+from hicdev.config import WristDyadConfig
+from hicdev.devices import DeviceEvent
+from hicdev.drivers.cia401 import Cia401IoModule
+from hicdev.drivers.cia406 import Cia406Encoder
+from hicdev.drivers.wrist_actuator import AmplifierActuator
+from hicdev.wire.bus import open_bus, parse_bus
+from hicdev.wire.port import CanPort
+
+HANDLES = ("h1", "h2")
+
+
+def passive_wrist(cfg):
+    """The participant of a rig file's ``[emulator.participants.hN]``."""
+    from hicdev.models.passive_wrist import PassiveWrist
+
+    return PassiveWrist(cfg.stiffness, cfg.damping, cfg.inertia, cfg.push, cfg.push_start, cfg.push_duration)
+
+
+class EmulatedWristDyad:
+    """The emulators of a wrist-dyad rig file served on a bus: in-process lockstep, or a thread."""
+
+    def __init__(self, config: WristDyadConfig, bus_url: str | None = None, lockstep: bool = False,
+                 participants=None, start_thread: bool = True):
+        from hicdev.emulators.node import LockstepHost, ThreadedHost
+        from hicdev.emulators.wrist_dyad import WristDyadSim
+        from hicdev.emulators.wrist_handle import WristHandleSim
+
+        url = bus_url or config.rig.bus
+        emu = config.emulator
+        people = participants or [passive_wrist(emu.participant(h)) for h in HANDLES]
+        seeds = (2 * emu.seed, 2 * emu.seed + 1)  # one noise stream per torque sensor
+        handles = [WristHandleSim(config.handles[h].io_node_id, config.handles[h].encoder_node_id, seed=s,
+                                  period=config.period, sensor_noise=emu.sensor_noise, participant=p)
+                   for h, s, p in zip(HANDLES, seeds, people)]
+        self.sim = WristDyadSim(handles, config.period)
+        hub = lockstep and parse_bus(url).interface in ("virtual", "hicdev-lockstep")
+        bus = open_bus(url, lockstep=hub)
+        self.in_step = hub  # the simulation moves only inside the controller's SYNC: its state is readable
+        if hub:
+            self.host = LockstepHost(bus, self.sim)
+        else:
+            self.host = ThreadedHost(bus, self.sim, lockstep=lockstep)
+            if start_thread:
+                self.host.start()
+        self.sim.power_on()
+
+    @property
+    def handles(self):
+        return self.sim.handles
+
+    def close(self) -> None:
+        self.host.close()
+
+
+class WristDyadRig:
+    """Drivers of both handles on one port: ``encoders``, ``io`` and ``actuators``, each [h1, h2]."""
+
+    def __init__(self, config: WristDyadConfig, lockstep: bool = False, participant=None,
+                 emulate: bool | None = None):
+        self.config = config
+        self.lockstep = lockstep
+        self.emulate = config.rig.emulated if emulate is None else emulate
+        self.events: list[DeviceEvent] = []
+        self.event_sinks: list = []
+        self.emulator: EmulatedWristDyad | None = None
+        spec = parse_bus(config.rig.bus)
+        hub = lockstep and self.emulate and spec.interface == "virtual"
+        self.port = CanPort(open_bus(spec, lockstep=hub))
+        rig, hw = config.rig, config.hardware
+        try:
+            if self.emulate:
+                self.emulator = EmulatedWristDyad(config, lockstep=lockstep, participants=participant)
+            self.encoders, self.io, self.actuators = [], [], []
+            for name in HANDLES:
+                h = config.handles[name]
+                self.encoders.append(Cia406Encoder(self.port, h.encoder_node_id, f"{name} encoder",
+                                                   counts_per_rev=hw.counts_per_rev, direction=h.direction,
+                                                   cycle_period_us=rig.period_us, heartbeat_ms=rig.heartbeat_ms,
+                                                   events=self._event))
+                io = Cia401IoModule(self.port, h.io_node_id, f"{name} io", heartbeat_ms=rig.heartbeat_ms,
+                                    master_node_id=rig.master_node_id, master_timeout_ms=rig.master_timeout_ms,
+                                    error_mask=0xFF, error_value=0x00, analog_error_code=0, events=self._event)
+                self.io.append(io)
+                self.actuators.append(AmplifierActuator(io, f"{name} actuator", hw.torque_constant, hw.peak_current,
+                                                        hw.sensor_capacity, torque_limit=config.limits.torque_limit,
+                                                        events=self._event))
+        except Exception:
+            self.close()
+            raise
+
+    @property
+    def devices(self) -> list:
+        """What the control loop reads each cycle (and waits for after SYNC)."""
+        return [*self.encoders, *self.actuators]
+
+    @property
+    def participant(self):
+        """The emulated participants [h1, h2], or None (real people, or an emulator elsewhere)."""
+        if self.emulator is not None:
+            return [h.participant for h in self.emulator.handles]
+        return None
+
+    def _event(self, ev: DeviceEvent) -> None:
+        self.events.append(ev)
+        for sink in self.event_sinks:
+            sink(ev)
+
+    def bring_up(self, find_timeout: float = 3.0) -> None:
+        """Find and configure every node (encoders zeroed here), then enable both amplifiers at zero torque."""
+        for enc, io in zip(self.encoders, self.io):
+            for dev in (enc, io):
+                dev.find(find_timeout)
+                dev.configure()
+        for act in self.actuators:
+            act.enable()
+
+    def close(self) -> None:
+        """Both enable lines off and zero current (each module is sent it before any is let go), then let go.
+
+        Idempotent. The modules go on watching the controller's heartbeat: once it stops they switch
+        their outputs off by themselves and go pre-operational, as after a crash.
+        """
+        acts = getattr(self, "actuators", [])
+        pending: BaseException | None = None
+        for act in acts:
+            try:
+                act.emergency_stop()
+            except Exception:
+                pass  # best effort on a dead bus; the other handle still gets its stop
+            except BaseException as exc:  # Ctrl-C: finish the safe state first
+                pending = pending or exc
+        for dev in [*getattr(self, "io", []), *getattr(self, "encoders", [])]:
+            try:
+                dev.close()
+            except Exception:
+                pass
+        self.actuators, self.io, self.encoders = [], [], []
+        if self.emulator is not None:
+            self.emulator.close()
+            self.emulator = None
+        if self.port is not None:
+            self.port.close()
+            self.port = None
+        if pending is not None:
+            raise pending
