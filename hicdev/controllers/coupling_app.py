@@ -86,7 +86,7 @@ class CouplingApp:
         enc.write(t, (e1.angle, e2.angle, e1.velocity, e2.velocity, e1.alarms, e2.alarms))
         torque.write(t, (a1.measured_torque, a2.measured_torque))
         command.write(t, (a1.commanded_current, a2.commanded_current, a1.commanded_torque, a2.commanded_torque))
-        coupling.write(t, (self.tau[0], self.tau[1], e2.angle - e1.angle, c.stiffness, c.damping, c.coupled))
-        amps.write(t, (a1.enabled, a2.enabled, a1.fault, a2.fault))
+        coupling.write(t, (self.tau[0], self.tau[1], e2.angle - e1.angle, c.stiffness, c.damping, int(c.coupled)))
+        amps.write(t, (int(a1.enabled), int(a2.enabled), int(a1.fault), int(a2.fault)))  # 1/0: numeric columns
         if self._truth_ch is not None:
             self._truth_ch.write(t, self._truth())
