@@ -45,7 +45,18 @@ class IoModule(CanopenSlave):
     def __init__(self, node_id: int, eds: str | None = None):
         self._din = 0
         self._ain = 0
+        self.cable_cut = False
         super().__init__(node_id, eds or eds_path())
+
+    def cut_cable(self) -> None:
+        """A fault to inject: the module's CAN cable is cut. It hears nothing and sends into nothing; its own
+        timers (the heartbeat consumer) run on, so it loses its master and reacts as configured."""
+        self.cable_cut = True
+        self.send = lambda arb_id, data=b"": None
+
+    def handle(self, msg) -> None:
+        if not self.cable_cut:
+            super().handle(msg)
 
     def _profile_hooks(self):
         return {(0x6200, 1): self._set_dout, (0x6411, 1): self._set_aout}
