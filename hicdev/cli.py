@@ -92,7 +92,7 @@ def main() -> None:
 
 @main.command(epilog="Exit status: 0 stopped by Ctrl-C, SIGTERM or --duration; 1 a failure (bad input, a bus "
                      "that cannot be opened or went away).")
-@click.argument("rig_kind", type=click.Choice(["linear-axes", "cyton"]))
+@click.argument("rig_kind", type=click.Choice(["linear-axes", "wrist-dyad", "cyton"]))
 @click.option("--rig", "rig_file", default=None, show_default="linear-axes",
               help=RIG_HELP + "; node ids and the emulated physics")
 @click.option("--bus", help="bus to serve on, overriding the rig file (e.g. socketcan:vcan0, remote:ws://127.0.0.1:54701/)")
@@ -129,6 +129,14 @@ def emulate(rig_kind: str, rig_file: str | None, bus: str | None, lockstep: bool
             raise click.UsageError("emulate cyton serves a pty on the wall clock: --link, --seed, --activation, "
                                    "--fault and --duration apply, not --rig, --bus, --lockstep or --instructions")
         return serve(link, 0 if seed is None else seed, activation, faults, duration)
+    if rig_kind == "wrist-dyad":  # the dual wrist rig (docs/wrist-rig.md)
+        from hicdev.cli_wrist import serve as serve_wrist
+
+        if instructions:
+            raise click.UsageError("emulate wrist-dyad: --instructions is not served yet (its participants are "
+                                   "the rig file's passive hands)")
+        _check_duration(duration)
+        return serve_wrist(rig_file, bus, lockstep, duration, seed)
     from hicdev.rig import EmulatedRig
     from hicdev.wire.participant_link import LinkError, parse_address
 
@@ -204,9 +212,10 @@ def emulate(rig_kind: str, rig_file: str | None, bus: str | None, lockstep: bool
 @click.option("--live", "live", is_flag=False, flag_value="127.0.0.1:8765", default=None, metavar="[HOST:]PORT",
               help="serve the session live to Foxglove (WebSocket; --live alone: 127.0.0.1:8765)")
 @click.option("--lsl", is_flag=True, help="publish Lab Streaming Layer outlets (channels, events as markers)")
+@click.option("--stiffness", type=float, default=None, help="coupling only: k_VC in N m/rad, overriding the rig file")
 def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: int | None, out: str | None,
         overwrite: bool, no_record: bool, bus: str | None, resume: str | None, fifo: int, live: str | None,
-        lsl: bool) -> None:
+        lsl: bool, stiffness: float | None) -> None:
     """Run WHAT on a rig: 'admittance' (free admittance control) or a protocol (a file or a packaged name).
 
     Every run records: without --out the file is named after WHAT, the seed and
@@ -218,6 +227,18 @@ def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: 
     if no_record and out is not None:
         raise click.ClickException("--no-record and --out: give one of them")
     command = " ".join(["hicdev", *sys.argv[1:]])
+    if what == "coupling":  # the dual wrist rig's virtual spring (hicdev/cli_wrist.py)
+        from hicdev.cli_wrist import DEFAULT_RIG, run_coupling_cli
+
+        if resume is not None or live is not None or lsl:
+            raise click.ClickException("coupling: --resume, --live and --lsl are not for this rig (yet)")
+        _check_duration(duration)
+        default = click.get_current_context().get_parameter_source("rig_file") == click.core.ParameterSource.DEFAULT
+        run_coupling_cli(DEFAULT_RIG if default else rig_file, duration, lockstep, seed, out, overwrite,
+                         not no_record, bus, stiffness, fifo, command, estop_key=_estop_key_thread)
+        return
+    if stiffness is not None:
+        raise click.ClickException("--stiffness: only for 'hicdev run coupling' (the wrist rig's virtual spring)")
     live = _live_options(live)
     if what == "admittance":
         if resume is not None:

@@ -420,6 +420,10 @@ def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
 
 
 def parse_wrist_rig(text: str, source: str = "<rig>") -> WristDyadConfig:
+    kind = rig_kind(text)
+    if kind != "wrist-dyad":
+        raise ConfigError(f"{source}: rig.kind: a {kind} rig, not a wrist-dyad one (rig.kind = \"wrist-dyad\", "
+                          "e.g. rigs/wrist-dyad.toml)")
     return parse_toml(text, source, WristDyadConfig, tags=("passive",))
 
 

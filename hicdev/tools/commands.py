@@ -12,7 +12,7 @@ import sys
 
 import click
 
-from hicdev.config import ConfigError, load_rig
+from hicdev.config import ConfigError, load_any_rig
 from hicdev.console import EXIT_FAILURE
 
 RIG_HELP = "rig file (TOML): a path, or a packaged rig's name (hicdev rigs)"
@@ -127,7 +127,7 @@ def rigs() -> None:
             first = ""
             if kind == "rigs":
                 try:
-                    c = load_rig(path)
+                    c = load_any_rig(path)
                     first = f"{c.rig.name}, bus {c.rig.bus}" + (", emulated" if c.rig.emulated else "") + (
                         ", emulator in another process" if c.rig.emulator_peer else "")
                 except ConfigError as exc:
