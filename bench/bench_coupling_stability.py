@@ -1,17 +1,19 @@
 """The virtual coupling of eq. 5.15 between two emulated wrist handles over the lockstep bus: pure spring
 and with the delay-compensating damper (hicdev/controllers/virtual_coupling.py), at two stiffnesses.
 
-    .venv/bin/python bench/bench_coupling_stability.py [--seconds 20] [--stiffness 17.2 34.4]
+    .venv/bin/python bench/bench_coupling_stability.py [--seconds 20] [--stiffness 17.2 34.4] [--late]
 
 Two handles (I/O module + encoder counter each) on one lockstep bus, a passive
 hand at each (inertia 0.0037, wrist 2.0 Nm/rad, damping 0.02 Nm s/rad
 assumed), hand 1 pushing 1 N m for 2 s; each 1 ms cycle the controller reads
 both encoders and sends the coupling torque through the I/O modules (torque
 limit 5 N m), once with b_VC = 0 (the thesis's law) and once with the default
-b_VC = k_VC (T + 1/(2 pi f_c)). Prints, per run, the largest |theta_1 -
-theta_2| (rad, true angles) in each 2 s window (the first holds the push), and
-the wall time. A growing column is a growing oscillation. Numbers, not a
-test: tests/test_virtual_coupling.py checks the decay.
+b_VC = k_VC (1.5 T + 1/(2 pi f_c)); with --late also with every command sent
+one cycle late (the torque of the angles read at SYNC k goes out after SYNC
+k+1: the worst latency the damper is sized for). Prints, per run, the largest
+|theta_1 - theta_2| (rad, true angles) in each 2 s window (the first holds
+the push), and the wall time. A growing column is a growing oscillation.
+Numbers, not a test: tests/test_virtual_coupling.py checks the decay.
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ from hicdev.wire.port import CanPort
 NODES = ((21, 22), (23, 24))
 
 
-def run(stiffness: float, damping: float | None, seconds: float, channel: str) -> tuple[list[float], float]:
+def run(stiffness: float, damping: float | None, seconds: float, channel: str,
+        late: bool = False) -> tuple[list[float], float]:
     hands = (PassiveWrist(push=1.0, push_start=0.0, push_duration=2.0), PassiveWrist())
     sims = [WristHandleSim(io, enc, seed=k, participant=h) for k, ((io, enc), h) in enumerate(zip(NODES, hands))]
     hosts = [LockstepHost(open_bus(f"virtual:{channel}", lockstep=True), sim) for sim in sims]
@@ -54,6 +57,7 @@ def run(stiffness: float, damping: float | None, seconds: float, channel: str) -
             acts.append(act)
         coupling = VirtualCoupling(stiffness, torque_limit=5.0, damping=damping)
         windows = [0.0] * int(seconds // 2)
+        held = (0.0, 0.0)
         t0 = time.perf_counter()
         for n in range(int(seconds * 1000)):
             port.send(0x080, b"")
@@ -63,6 +67,8 @@ def run(stiffness: float, damping: float | None, seconds: float, channel: str) -
                 e.read()
                 a.read()
             t1, t2 = coupling.torques(encs[0].angle, encs[1].angle)
+            if late:  # send last cycle's
+                (t1, t2), held = held, (t1, t2)
             acts[0].set_torque(t1)
             acts[1].set_torque(t2)
             for a in acts:
@@ -80,14 +86,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--stiffness", type=float, nargs="+", default=[17.2, 34.4])
+    ap.add_argument("--late", action="store_true", help="also run with every command sent one cycle late")
     args = ap.parse_args()
     for k, stiffness in enumerate(args.stiffness):
-        for damping in (0.0, None):
-            b = compensating_damping(stiffness, 0.001) if damping is None else damping
-            windows, wall = run(stiffness, damping, args.seconds, f"coupling-bench-{k}-{b}")
-            cols = " ".join(f"{x:.1e}" for x in windows)
-            print(f"k_VC {stiffness:5.1f} N m/rad, b_VC {b:.4f} N m s/rad: max |dtheta| per 2 s window: {cols}   "
-                  f"({args.seconds:g} s in {wall:.1f} s wall)")
+        for late in (False, True) if args.late else (False,):
+            for damping in (0.0, None):
+                b = compensating_damping(stiffness, 0.001) if damping is None else damping
+                windows, wall = run(stiffness, damping, args.seconds, f"coupling-bench-{k}-{b}-{late}", late)
+                cols = " ".join(f"{x:.1e}" for x in windows)
+                print(f"k_VC {stiffness:5.1f} N m/rad, b_VC {b:.4f} N m s/rad{', 1 cycle late' if late else ''}: "
+                      f"max |dtheta| per 2 s window: {cols}   ({args.seconds:g} s in {wall:.1f} s wall)")
 
 
 if __name__ == "__main__":

@@ -238,7 +238,7 @@ class WristLimitsConfig(_Strict):
 
 class CouplingConfig(_Strict):
     stiffness: float = Field(17.2, ge=0, description="k_VC, N m/rad (thesis eq. 5.15)")
-    damping: float | None = Field(None, ge=0, description="b_VC, N m s/rad; default k_VC (T + 1/(2 pi 2 kHz)), "
+    damping: float | None = Field(None, ge=0, description="b_VC, N m s/rad; default k_VC (1.5 T + 1/(2 pi 2 kHz)), "
                                                           "which cancels the loop's delay")
     coupled: bool = Field(True, description="false: solo, no torque between the handles")
 

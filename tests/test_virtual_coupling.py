@@ -8,7 +8,7 @@ written out here independently of hicdev/controllers/virtual_coupling.py:
 
     d_k = theta_2,k - theta_1,k,  tau_1 = clip(k_VC d_k + b_VC (d_k - d_k-1) / T),  tau_2 = -tau_1
 
-with the damper b_VC = k_VC (T + 1 / (2 pi 2 kHz)) (docs/wrist-rig.md; 0 in the first cycle, which has no
+with the damper b_VC = k_VC (1.5 T + 1 / (2 pi 2 kHz)) (docs/wrist-rig.md; 0 in the first cycle, which has no
 d_k-1). And |d| decays, with no 2 s window after the push larger than the one before (one count of slack),
 over 20 s, at the thesis's 17.2 N m/rad and at twice that.
 """
@@ -69,7 +69,7 @@ def test_commanded_torque_is_the_coupling_law_of_the_angles_read_and_the_pair_se
     io_ids = [0x200 + cfg.handles[h].io_node_id for h in HANDLES]
     cycles = _cycles(rec, enc_ids, io_ids)
     assert len(cycles) == 22500
-    b = stiffness * (T + 1 / (2 * math.pi * 2000.0))
+    b = stiffness * (1.5 * T + 1 / (2 * math.pi * 2000.0))
     worst, prev, diffs = 0.0, None, []
     for c in cycles:
         d = c[("theta", 1)] - c[("theta", 0)]

@@ -11,24 +11,27 @@ Why the damper (docs/wrist-rig.md, "Virtual coupling", has the numbers).
 Relative to each other the two handles are one mass J/2 on the spring k_VC
 with damping b/2 (J = 0.005 kg m^2 hand and manipulandum, b = 0.021 N m s/rad
 wrist and bearing, per handle). The rendered spring acts T_d late: the angle
-is sampled at SYNC, the command held over the next period (zero-order hold:
-T/2 on average), the RPDO reaches the module up to half a period after the
-sample on a real-time loop, the current loop lags 1/(2 pi f_c) (80 us at an
-assumed 2 kHz). A late spring is a spring minus a damper of k_VC T_d: the
-relative mode grows once k_VC T_d > b/2. With T_d = T/2 (lockstep) that is
-k_VC > 21 N m/rad: 17.2 decays, 34.4 limit-cycles at the torque limit,
-which is what the plain spring did on the emulated rig (Colgate & Schenkel
-1997 give the same bound, b > K T / 2, for a sampled wall).
+is sampled at SYNC, the command reaches the module some latency L after it
+(0 in lockstep; on the real bus after four TPDOs and the computation, about
+0.6 ms at 1 Mbit/s; a full period if the module applied RPDOs on SYNC), is
+held over a period (zero-order hold: T/2 on average), and the current loop
+lags 1/(2 pi f_c) (80 us at an assumed 2 kHz). A late spring is a spring
+minus a damper of k_VC T_d: the relative mode grows once k_VC T_d > b/2.
+In lockstep (T_d = T/2 + 80 us) that is k_VC > 18 N m/rad: 17.2 decays,
+34.4 limit-cycles at the torque limit, which is what the plain spring did
+(Colgate & Schenkel 1997 give the same bound, b > K T / 2, for a sampled
+wall).
 
-The damper cancels that: b_VC = k_VC T_d with the worst-case delay
-T_d = T + 1/(2 pi f_c) (the default ``damping``). It acts on the backward
-difference of the angles read, which itself lags T/2, so at the coupled mode
-(about 19 Hz at 34.4 N m/rad) it is 99 % a damper; the net damping of the
-relative mode is then at least b/2 > 0 whatever the delay between T/2 and
-T_d, i.e. the coupling no longer feeds energy into the pair. The sensor
+The damper cancels that: b_VC = k_VC T_d for the worst delay above,
+T_d = T (one cycle late) + T/2 (hold) + 1/(2 pi f_c) (the default
+``damping``). It acts on the backward difference of the angles read, which
+lags T/2 itself, so at the coupled mode (about 19 Hz at 34.4 N m/rad) it is
+99 % a damper; the relative mode's net damping is then at least b/2 > 0 for
+any latency from 0 to one cycle (and k_VC (T_d - T/2 - 80 us) more with
+less), i.e. the coupling no longer feeds energy into the pair. The sensor
 filters do not enter: the coupling reads only the encoders. Quantisation: one
 count per period (2 pi / 20 000 rad in 1 ms) is 0.31 rad/s in the estimate,
-b_VC x 0.31 = 0.012 N m at 34.4 N m/rad, RMS about 0.005 N m (below the
+b_VC x 0.31 = 0.017 N m at 34.4 N m/rad, RMS about 0.007 N m (below the
 TRT-100's noise); no filter, since a filter's lag would be delay the damper
 must cover again. Strict passivity against any passive hand up to the Nyquist
 frequency (Colgate: b > K T/2 + |B| with b the handle's own bearing damping
@@ -44,8 +47,8 @@ CURRENT_LOOP_HZ = 2000.0  # the amplifier's current loop (assumed, docs/devices.
 
 
 def compensating_damping(stiffness: float, period: float, current_loop_hz: float = CURRENT_LOOP_HZ) -> float:
-    """b_VC = k_VC T_d, T_d = one period + the current loop's time constant (N m s/rad)."""
-    return stiffness * (period + 1.0 / (2.0 * math.pi * current_loop_hz))
+    """b_VC = k_VC T_d, T_d = 1.5 periods (one late, half held) + the current loop's time constant (N m s/rad)."""
+    return stiffness * (1.5 * period + 1.0 / (2.0 * math.pi * current_loop_hz))
 
 
 class VirtualCoupling:

@@ -22,7 +22,7 @@ import struct
 from hicdev.emulators.canopen import Abort, CanopenSlave
 from hicdev.emulators.canopen.emcy import ERR_GENERIC
 from hicdev.emulators.canopen.store import ABORT_RANGE
-from hicdev.models.quadrature import QuadratureEncoder, decode_x4
+from hicdev.models.quadrature import QuadratureEncoder
 from hicdev.specs import spec_path
 
 EDS_NAME = "cia406_encoder.eds"
@@ -100,12 +100,12 @@ class EncoderModule(CanopenSlave):
     # ------------------------------------------------------------------ cycle
     def advance(self, dt: float) -> None:
         """Sample the A/B lines over the last ``dt`` s (the shaft went to :attr:`shaft_angle`) and count."""
-        angle = self.shaft_angle
-        states = self.encoder.sample(self._last_angle, angle, dt)
+        angle, last = self.shaft_angle, self._last_angle
         self._last_angle = angle
         if not self._powered:
+            self.encoder.sample(last, angle, dt)  # the lines move on unseen (a glitch is spent)
             return
-        counts, illegal, self._line_state = decode_x4(self._line_state, states)
+        counts, illegal, self._line_state = self.encoder.decode_move(self._line_state, last, angle, dt)
         self._raw += counts
         self._update_position()
         if illegal:

@@ -62,6 +62,22 @@ class QuadratureEncoder:
         return GRAY[counts & 3]
 
 
+    def decode_move(self, previous: int, angle0: float, angle1: float, dt: float) -> tuple[int, int, int]:
+        """x4-decode the lines sampled while the shaft went from ``angle0`` to ``angle1`` in ``dt``, after
+        the state ``previous``: (counts, illegal transitions, last state), as :func:`decode_x4` of
+        :meth:`sample`.
+
+        Without a glitch, from the state of ``angle0``, and at most one count between two samples (a
+        linear move of at most as many counts as samples), every sample is a count or none: the count is
+        the difference of the end counts, with no sample drawn.
+        """
+        c0, c1 = self.count(angle0), self.count(angle1)
+        if (not self._glitch and previous == GRAY[c0 & 3]
+                and abs(angle1 - angle0) * self._scale <= max(1, round(dt * self.sample_rate))):
+            return c1 - c0, 0, int(GRAY[c1 & 3])
+        return decode_x4(previous, self.sample(angle0, angle1, dt))
+
+
 def decode_x4(previous: int, states: np.ndarray) -> tuple[int, int, int]:
     """x4 decoding of sampled states after the state ``previous``: (counts, illegal transitions, last state)."""
     steps = _STEP_OF_STATE[np.concatenate(([previous], states))]
