@@ -56,7 +56,9 @@ def coupling_app(sess: Session, stiffness: float | None = None) -> CouplingApp:
     cfg = sess.config
     c = cfg.coupling
     k = c.stiffness if stiffness is None else stiffness
-    damping = c.damping if stiffness is None or c.damping is None else c.damping * k / c.stiffness
+    damping = c.damping
+    if stiffness is not None and damping is not None and c.stiffness > 0:
+        damping *= k / c.stiffness  # a rig file's damper keeps its ratio to the spring
     coupling = VirtualCoupling(k, cfg.limits.torque_limit, coupled=c.coupled, period=cfg.period, damping=damping)
     return CouplingApp(sess.rig.encoders, sess.rig.actuators, coupling, sess.recorder, truth=truth_of(sess))
 
