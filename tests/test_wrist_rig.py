@@ -128,3 +128,16 @@ def test_trt100_torque_from_the_raw_can_is_the_emulators_within_its_noise_and_sa
             assert beyond.sum() > 10
             assert np.all(measured[beyond] == -32767 * LSB)  # the capacity, exactly: the converter's end
         assert not np.any(np.abs(measured) > CAPACITY + 1e-12)
+
+
+def test_lockstep_runs_are_bit_identical_for_a_seed_and_differ_for_another(tmp_path):
+    cfg = load_wrist_rig(RIG)
+    runs = []
+    for k, seed in enumerate((3, 3, 4)):
+        out = tmp_path / f"r{k}.mcap"
+        run_coupling(cfg.with_bus(f"virtual:det-{k}"), 0.8, lockstep=True, seed=seed, out=out)
+        f = read_recording(out).frames
+        runs.append([(round(float(t) * 1e9), int(i), bytes(d[:n]), bool(r))
+                     for t, i, d, n, r in zip(f.t, f.id, f.data, f.dlc, f.rx)])
+    assert runs[0] == runs[1]
+    assert runs[0] != runs[2]  # the torque sensors' noise follows the seed
