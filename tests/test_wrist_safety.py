@@ -269,3 +269,16 @@ def test_a_controller_that_dies_leaves_both_modules_to_switch_themselves_off(tmp
         assert sess.loop.stats.cycles > 0
     finally:
         emu.close()
+
+
+def test_the_rig_files_torque_limit_bounds_every_current_command_on_the_wire(runs):
+    import struct
+
+    cfg = load_wrist_rig(RIG)
+    cfg = cfg.model_copy(update={"limits": cfg.limits.model_copy(update={"torque_limit": 0.3})})
+    run = runs(cfg)
+    run.step(1500)  # the push (1 N m from 0.5 s) asks for more than 0.3 N m
+    step = 0.75 * 20.0 / 32767
+    codes = [struct.unpack("<Bh", d)[1] for c, a, d, rx in run.frames if a in run.rpdo and not rx and c >= 0]
+    assert max(abs(c) for c in codes) == round(0.3 / step)  # reached, never passed
+    assert not run.sess.safety.stopped
