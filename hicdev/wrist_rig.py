@@ -11,7 +11,7 @@ emulator in another process (``hicdev emulate wrist-dyad``) or the real rig.
 from __future__ import annotations
 
 from hicdev.config import WristDyadConfig
-from hicdev.devices import DeviceEvent
+from hicdev.devices import DeviceError, DeviceEvent
 from hicdev.drivers.cia401 import Cia401IoModule
 from hicdev.drivers.cia406 import Cia406Encoder
 from hicdev.drivers.wrist_actuator import AmplifierActuator
@@ -123,8 +123,38 @@ class WristDyadRig:
             for dev in (enc, io):
                 dev.find(find_timeout)
                 dev.configure()
+        if self.lockstep and not self.emulate:
+            self.check_peer_runs_lockstep()
         for act in self.actuators:
             act.enable()
+
+    def check_peer_runs_lockstep(self, periods: float = 2.5) -> None:
+        """Refuse a lockstep run against an emulator on the wall clock (as ``LinearAxesRig`` does).
+
+        An emulator in lockstep beats its heartbeats (0x1017, set by ``configure()``) on simulated time,
+        which only SYNC moves, and none is sent yet: two heartbeats of one node within ``periods``
+        heartbeat periods are a wall clock. Costs that long once, at bring-up.
+        """
+        port, beats = self.port, {}
+
+        def on_heartbeat(msg) -> None:
+            if bytes(msg.data[:1]) != b"\x00":  # not a boot-up
+                beats[msg.arbitration_id] = beats.get(msg.arbitration_id, 0) + 1
+
+        ids = [0x700 + d.node_id for d in (*self.encoders, *self.io)]
+        for i in ids:
+            port.subscribe(i, on_heartbeat)
+        try:
+            port.wait_until(lambda: any(n >= 2 for n in beats.values()), periods * self.config.rig.heartbeat_ms * 1e-3)
+        finally:
+            for i in ids:
+                port.unsubscribe(i, on_heartbeat)
+        twice = [i - 0x700 for i, n in beats.items() if n >= 2]
+        if twice:
+            raise DeviceError(
+                f"--lockstep: the emulator on {self.config.rig.bus} runs in real time (node {twice[0]} sent two "
+                "heartbeats with no SYNC between them: its clock is the wall, not the SYNC); start it with "
+                "'hicdev emulate wrist-dyad --lockstep', or run this client without --lockstep")
 
     def close(self) -> None:
         """Both enable lines off and zero current (each module is sent it before any is let go), then let go.

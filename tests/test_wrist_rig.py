@@ -141,3 +141,18 @@ def test_lockstep_runs_are_bit_identical_for_a_seed_and_differ_for_another(tmp_p
                      for t, i, d, n, r in zip(f.t, f.id, f.data, f.dlc, f.rx)])
     assert runs[0] == runs[1]
     assert runs[0] != runs[2]  # the torque sensors' noise follows the seed
+
+
+def test_lockstep_against_an_emulator_on_the_wall_clock_is_refused_before_anything_is_enabled(tmp_path):
+    from hicdev.wrist_rig import EmulatedWristDyad
+
+    cfg = load_wrist_rig(ROOT / "rigs" / "wrist-dyad-client.toml").with_bus("virtual:wall-clock-peer")
+    emu = EmulatedWristDyad(cfg, lockstep=False)  # `hicdev emulate wrist-dyad` without --lockstep
+    try:
+        res = invoke("run", "coupling", "--rig", ROOT / "rigs" / "wrist-dyad-client.toml", "--bus",
+                     "virtual:wall-clock-peer", "--lockstep", "--duration", "1", "--out", tmp_path / "x.mcap")
+        assert res.exit_code == 1 and "runs in real time" in res.output, res.output
+        assert all(h.io.digital_out == 0 for h in emu.handles)  # never enabled
+        assert not (tmp_path / "x.mcap").exists()
+    finally:
+        emu.close()
