@@ -216,7 +216,8 @@ def emulate(rig_kind: str, rig_file: str | None, bus: str | None, lockstep: bool
 def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: int | None, out: str | None,
         overwrite: bool, no_record: bool, bus: str | None, resume: str | None, fifo: int, live: str | None,
         lsl: bool, stiffness: float | None) -> None:
-    """Run WHAT on a rig: 'admittance' (free admittance control) or a protocol (a file or a packaged name).
+    """Run WHAT on a rig: 'admittance' (free admittance control), 'coupling' (the wrist rig's virtual spring,
+    rig wrist-dyad by default) or a protocol (a file or a packaged name).
 
     Every run records: without --out the file is named after WHAT, the seed and
     the time, in the current folder, and the banner says where. An existing
