@@ -8,6 +8,7 @@ differ only in the rig file.
 from __future__ import annotations
 
 import math
+import os
 import platform
 import signal
 import sys
@@ -27,6 +28,25 @@ from hicdev.rig import LinearAxesRig
 
 class OutputExists(ConfigError):
     """``--out`` names a file that exists and overwriting was not asked for."""
+
+
+#: wall seconds a lockstep loop waits for the devices' answers to one SYNC before it counts the
+#: cycle as missed (LockstepClock.answer_timeout); a slow host (qemu TCG) may need more
+ANSWER_TIMEOUT_ENV = "HICDEV_LOCKSTEP_ANSWER_TIMEOUT"
+
+
+def lockstep_answer_timeout(default: float) -> float:
+    """``HICDEV_LOCKSTEP_ANSWER_TIMEOUT`` (seconds > 0) if set, else ``default``."""
+    raw = os.environ.get(ANSWER_TIMEOUT_ENV, "").strip()
+    if not raw:
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and math.isfinite(value)):
+        raise ConfigError(f"{ANSWER_TIMEOUT_ENV}={raw!r}: give the lockstep answer timeout in seconds (> 0)")
+    return value
 
 
 def partial_path(out: Path) -> Path:
@@ -68,6 +88,8 @@ class Session:
                               "this rig file names real hardware")
         if seed is not None:
             config = config.model_copy(update={"emulator": config.emulator.model_copy(update={"seed": seed})})
+        # read before anything is opened: a bad value costs no recording file
+        answer_timeout = lockstep_answer_timeout(LockstepClock(config.period).answer_timeout) if lockstep else None
         self.config = config
         self.lockstep = lockstep
         self.seed = config.emulator.seed
@@ -124,6 +146,8 @@ class Session:
         self.rig.event_sinks.append(self.safety.device_event)
         period = config.period
         self.clock = LockstepClock(period) if lockstep else RealTimeClock(period, fifo_priority=fifo_priority)
+        if lockstep:
+            self.clock.answer_timeout = answer_timeout
         self.loop: ControlLoop | None = None
 
     def _live_publishers(self, live, lsl: bool) -> list:

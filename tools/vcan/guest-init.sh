@@ -72,6 +72,9 @@ ip link set up "$VCAN" || fail "cannot bring $VCAN up"
 echo 8388608 > /proc/sys/net/core/rmem_max
 echo 4194304 > /proc/sys/net/core/rmem_default
 say "$VCAN is up after $(uptime_s) s"
+# Loopback: cross-process tests talk TCP on 127.0.0.1 beside the bus (the participant link of
+# hicdev emulate --instructions); PID 1 of an initramfs starts with lo down.
+ip link set up lo || fail "cannot bring lo up"
 
 # The chroot's kernel filesystems and the writable places: / is the host's
 # root, read-only, so /tmp, /run, /var/tmp and /dev/shm are tmpfs here.
