@@ -170,3 +170,23 @@ def test_force_xd_covariance_is_eq_3_31():
                          zero[None], pri.xd)
     np.testing.assert_allclose(force_xd_covariance(pri, a, star), 2.0 * T.DD + 20.0 * T.D + 300.0 * T.k,
                                rtol=1e-9, atol=1e-15)
+
+
+def test_model_with_the_impedance_off_is_the_naive_gp_it_copied():
+    """Algorithm 3.1 step 3: with every impedance EMV zero and sigma_v^2 = 0 the model is u_eps alone, the
+    naive GP's SE and white noise copied, so its predictions equal scikit-learn's (same 1/2 convention)."""
+    from hicdev.analysis.bayesian.naive import train_naive
+
+    rng = np.random.default_rng(5)
+    t = np.linspace(0.0, 6.0, 40)
+    x, dx, ddx = curve(t)
+    u = np.sin(2.0 * t) + 0.05 * rng.standard_normal(t.size)
+    for gamma in ("t", "x"):
+        tr, te = inputs(t[::2], x[::2], dx[::2], ddx[::2], 0, gamma), inputs(t[1::2], x[1::2], dx[1::2], ddx[1::2], 0, gamma)
+        naive = train_naive(tr.xibar, u[::2], seed=0)
+        pri = Priors(0.0, 0.0, 0.0, SE(1e-6, (0.3,) * tr.gamma.shape[1]), noise=0.0, u_eps=naive.se,
+                     u_eps_white=naive.noise)
+        mean, var = BayesianImpedanceModel(pri).fit(tr, u[::2]).predict_force(te)
+        n_mean, n_var = naive.predict(te.xibar)
+        assert np.allclose(mean, n_mean, rtol=1e-6, atol=1e-8 * np.std(u)), gamma
+        assert np.allclose(var, n_var, rtol=1e-5, atol=1e-8), gamma

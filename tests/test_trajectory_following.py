@@ -114,6 +114,36 @@ def test_simulation_grid_and_intention_on_the_recorded_session(session):
     assert 0 < it["high"]["mean_sd_m"] < 1e-3  # prior SD of x_d: 1 mm
 
 
+@pytest.mark.parametrize("gamma", ["x", "t"])
+def test_simulation_validation_holds_out_the_training_samples(session, gamma):
+    """Both grids start at the first sample: without the hold-out every 0.2 Hz and every third 3 Hz training
+    sample was also validated, where a naive GP whose ML-II noise collapsed scores its noise level."""
+    idx = session.select(session.repetitions)
+    rate = study.SIM[gamma][0]
+    tr, va = study.simulation_split(session, idx, rate)
+    full = downsample(session.t, idx, study.VALIDATION_HZ)
+    assert np.intersect1d(tr, va).size == 0 and np.intersect1d(tr, full).size > 0
+    assert va.size == full.size - np.intersect1d(tr, full).size and np.all(np.diff(va) > 0)
+
+
+def test_lockstep_answer_timeout_comes_from_the_environment(monkeypatch, tmp_path):
+    """A slow host (qemu TCG) raises the lockstep answer timeout; a bad value is one line and no file."""
+    from hicdev.session import ANSWER_TIMEOUT_ENV, Session
+
+    cfg = load_rig(RIG_CH3)
+    monkeypatch.setenv(ANSWER_TIMEOUT_ENV, "7.5")
+    sess = Session(cfg, lockstep=True)
+    try:
+        assert sess.clock.answer_timeout == 7.5
+    finally:
+        sess.close()
+    for bad in ("soon", "0", "-1", "inf"):
+        monkeypatch.setenv(ANSWER_TIMEOUT_ENV, bad)
+        with pytest.raises(ConfigError, match=ANSWER_TIMEOUT_ENV):
+            Session(cfg, lockstep=True, out=tmp_path / "x.mcap")
+        assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.slow
 def test_cli_json_and_plots_of_a_simulation_session(session, tmp_path):
     import json

@@ -4,7 +4,7 @@ All on :class:`~.sessions.TrackingSession` data, both Cartesian axes (n = 2 in e
 the equilibrium definition of the desired trajectory (eq. 3.26) throughout.
 
 Simulation (3.5.3 gamma = x, 3.5.4 gamma = t): training samples at 0.2 Hz (gamma = x) or 3 Hz
-(gamma = t), validation at 10 Hz, over all repetitions of the session; the naive GP trained
+(gamma = t), validation at 10 Hz less the training samples, over all repetitions of the session; the naive GP trained
 per axis by ML-II on the training samples (:mod:`.naive`), its SE copied to the estimated-force
 prior (SE and white noise level, Algorithm 3.1 step 3); mu_m = 3 kg, deterministic m, d, k; x_d {1e-6, (0.2 0.2)} (x) or {1e-6, (0.3)} (t);
 sigma_v^2 = 1e-4; SMSE and MSLL over a grid of mu_d x mu_k.
@@ -70,12 +70,25 @@ def _naive(s: TrackingSession, idx: np.ndarray, gamma: str, seed: int) -> list[N
 # ----------------------------------------------------------------------------- simulation
 
 
+def simulation_split(s: TrackingSession, idx: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Training samples at ``rate``, validation samples at VALIDATION_HZ that are not training samples.
+
+    Both grids start at the first sample, so every third 3 Hz and every 0.2 Hz training sample is
+    also a 10 Hz sample: predicting a training target measures no generalisation, and there an
+    ML-II fit whose noise collapsed (interpolating) scores a log loss its noise level buys, not
+    its prediction (an MSLL advantage of 0.08 for the naive GP on one axis of seed 2, uniform
+    over the EMV grid).
+    """
+    tr = downsample(s.t, idx, rate)
+    va = downsample(s.t, idx, VALIDATION_HZ)
+    return tr, np.setdiff1d(va, tr, assume_unique=True)
+
+
 def simulation_grid(s: TrackingSession, gamma: str, grid_d=GRID_D, grid_k=GRID_K, seed: int = 0) -> dict:
     """SMSE and MSLL of the Bayesian model over the EMV grid, and of the naive GP (Figs. 3.5, 3.7)."""
     rate, xd = SIM[gamma]
     all_idx = s.select(s.repetitions)
-    tr = downsample(s.t, all_idx, rate)
-    va = downsample(s.t, all_idx, VALIDATION_HZ)
+    tr, va = simulation_split(s, all_idx, rate)
     naive = _naive(s, tr, gamma, seed)
     u_tr, u_va = s.u[tr], s.u[va]
     nm, nv = zip(*(n.predict(_inputs(s, va, axis, gamma).xibar) for axis, n in enumerate(naive)))
