@@ -184,6 +184,10 @@ def test_experiment_smse_falls_with_the_training_points():
     assert ident[0] > ident[1] > ident[2], ident
     assert diff[2] >= ident[2] and diff[0] > diff[2], (ident, diff)  # unseen regions predict worse
     assert res["identical"]["candidates"] > res["different"]["candidates"] > 40
+    for scen in ("identical", "different"):  # every candidate trains: identical regions predict best
+        ref = res[scen]["references"]
+        assert all(np.isfinite(v) and v >= 0 for v in ref.values()), (scen, ref)
+    assert res["identical"]["references"]["smse_all_candidates"] < res["identical"]["mean"][-1]
 
 
 def test_downsample_picks_the_nearest_samples_of_the_grid():

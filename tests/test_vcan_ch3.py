@@ -7,8 +7,9 @@ process with the client rig file, in lockstep. Under qemu TCG a cycle takes tens
 Python, and the arm plans the whole reference at the go cue: the client's lockstep answer
 timeout is raised with HICDEV_LOCKSTEP_ANSWER_TIMEOUT (scaled by HICDEV_TIME_SLACK).
 
-One short repetition (it times out 2.5 s after the go cue) keeps the run within the VM's
-budget; the recording must equal, bit for bit, the same protocol run in one process.
+One short repetition (0.2 s wait, it times out 1.5 s after the go cue, 0.5 s of it after the
+1 s lead-in: about 2.6 s of control time) keeps the run within the VM's budget; the recording
+must equal, bit for bit, the same protocol run in one process.
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ CLIENT_RIG = ROOT / "rigs" / "linear-axes-arm-ch3-client.toml"
 
 def short_protocol(tmp_path: Path) -> Path:
     text = PROTOCOL.read_text()
-    for old, new in (("repetitions = 15", "repetitions = 1"), ("repetition_timeout = 60.0", "repetition_timeout = 2.5")):
+    for old, new in (("repetitions = 15", "repetitions = 1"), ("repetition_timeout = 60.0", "repetition_timeout = 1.5"),
+                     ("wait = [1.0, 1.0]", "wait = [0.2, 0.2]"), ("hold_at_end = 0.5", "hold_at_end = 0.1")):
         assert old in text, f"{PROTOCOL} no longer says {old!r}"
         text = text.replace(old, new)
     path = tmp_path / "short_tracking.toml"
@@ -70,8 +72,13 @@ def run_two_processes(tmp_path: Path, proto: Path, bus_url: str, out: Path) -> s
 
 
 def test_tracking_protocol_over_vcan_in_two_processes_equals_one_process(tmp_path):
+    check_two_processes_equal_one(tmp_path, f"socketcan:{VCAN}")
+
+
+def check_two_processes_equal_one(tmp_path: Path, bus_url: str) -> None:
+    """The check itself, on any bus two processes share (also run over python-can-remote, by hand)."""
     proto = short_protocol(tmp_path)
-    client = run_two_processes(tmp_path, proto, f"socketcan:{VCAN}", tmp_path / "two.mcap")
+    client = run_two_processes(tmp_path, proto, bus_url, tmp_path / "two.mcap")
     assert "1 trials completed (0 perturbed), 0 incomplete" in client.stderr, client.stderr
     two = read_recording(tmp_path / "two.mcap")
     kinds = [e["kind"] for e in two.events]
@@ -81,7 +88,7 @@ def test_tracking_protocol_over_vcan_in_two_processes_equals_one_process(tmp_pat
     axes = two.channels["/axes"]
     after = axes["t"] >= told[0]["t"]
     moved = np.hypot(axes["x1"][after] - axes["x1"][after][0], axes["x2"][after] - axes["x2"][after][0])
-    assert moved.max() > 0.02, f"the cart moved only {moved.max() * 1e3:.1f} mm after the go cue"
+    assert moved.max() > 0.01, f"the cart moved only {moved.max() * 1e3:.1f} mm after the go cue"
     one = read_recording(run_protocol(parse_protocol(proto.read_text(), str(proto)), load_rig(RIG),
                                       lockstep=True, seed=3, out=tmp_path / "one.mcap").out)
     a = one.channels["/axes"]

@@ -95,7 +95,9 @@ def _experiment(sessions: list[TrackingSession], repeats: int, seed: int) -> dic
         mean = means.mean(0)
         sd = np.sqrt(np.mean(sds**2 + means**2, 0) - mean**2)
         out[scen] = {"mean": mean.tolist(), "sd": sd.tolist(),
-                     "candidates": [p[scen]["candidates"] for p in parts]}
+                     "candidates": [p[scen]["candidates"] for p in parts],
+                     "references": {k: float(np.mean([p[scen]["references"][k] for p in parts]))
+                                    for k in parts[0][scen]["references"]}}
     return out
 
 
@@ -134,6 +136,9 @@ def format_text(res: dict) -> str:
             lines.append(f"experiment {scen} regions: mean SMSE h=2 {m[0]:.4f}, h=10 {m[8]:.4f}, "
                          f"h=50 {m[-1]:.4f} ({ex['repeats']} repeats x 5 validation repetitions x "
                          f"{ex['sessions']} session(s))")
+            r = ex[scen]["references"]
+            lines.append(f"  every candidate: SMSE {r['smse_all_candidates']:.4f}; naive GP {r['smse_naive']:.4f}; "
+                         f"rig admittance law {r['smse_admittance']:.4f}")
     return "\n".join(lines) + "\n"
 
 

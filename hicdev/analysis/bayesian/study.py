@@ -56,6 +56,7 @@ EXP_TRAIN_REPS = (6, 7, 8, 9, 10)
 EXP_VALID_REPS = (11, 12, 13, 14, 15)
 EXP_VALIDATION_POINTS = 200
 EXP_H = tuple(range(2, 51))
+EXP_ADMITTANCE = (5.0, 15.0)  # M, D of eq. 3.40 (section 3.6.1): the rig's law, a reference only
 NAIVE_POOL = 100
 
 
@@ -241,7 +242,7 @@ def experiment(s: TrackingSession, repeats: int = 100, hs=EXP_H, seed: int = 0, 
             raise ValueError(f"{s.path}: {scenario} regions: only {cand.size} training candidates "
                              f"(need {max(hs)})")
         naive = _naive(s, _uniform(cand, naive_pool), "xv", seed)
-        curves = []
+        curves, refs = [], []
         for rep in EXP_VALID_REPS:
             rep_idx = s.select([rep])
             if q_valid is not None:
@@ -250,6 +251,25 @@ def experiment(s: TrackingSession, repeats: int = 100, hs=EXP_H, seed: int = 0, 
             fx = _fixed(s, cand, valid, naive)
             orders = np.array([rng.permutation(cand.size) for _ in range(repeats)])
             curves.append(_smse_curves(fx, s.u[cand], s.u[valid], orders, hs))
+            refs.append(_references(s, cand, valid, fx, naive))
         c = np.concatenate(curves)
-        out[scenario] = {"mean": c.mean(0).tolist(), "sd": c.std(0).tolist(), "candidates": int(cand.size)}
+        out[scenario] = {"mean": c.mean(0).tolist(), "sd": c.std(0).tolist(), "candidates": int(cand.size),
+                         "references": {k: float(np.mean([r[k] for r in refs])) for k in refs[0]}}
     return out
+
+
+def _references(s: TrackingSession, cand: np.ndarray, valid: np.ndarray, fx: _Fixed, naive: list[NaiveGP]) -> dict:
+    """What the data of one validation repetition support, beside the curve (docs/chapter3.md).
+
+    ``smse_all_candidates``: the Bayesian model trained on every candidate (h = all);
+    ``smse_naive``: the estimated-force prior's naive GP (ML-II on up to NAIVE_POOL candidates);
+    ``smse_admittance``: the rig's own law u = M x'' + D x' (eq. 3.40): the force is a function
+    of the state, so what the curve misses is information the training region lacks, not noise.
+    """
+    u_v = s.u[valid]
+    all_orders = np.arange(cand.size)[None, :]
+    naive_mean = np.stack([n.predict(_inputs(s, valid, a, "xv").xibar)[0] for a, n in enumerate(naive)], 1)
+    m, d = EXP_ADMITTANCE
+    return {"smse_all_candidates": float(_smse_curves(fx, s.u[cand], u_v, all_orders, [cand.size])[0, 0]),
+            "smse_naive": metrics.smse(u_v, naive_mean),
+            "smse_admittance": metrics.smse(u_v, m * s.ddx[valid] + d * s.dx[valid])}
