@@ -4,7 +4,7 @@ All on :class:`~.sessions.TrackingSession` data, both Cartesian axes (n = 2 in e
 the equilibrium definition of the desired trajectory (eq. 3.26) throughout.
 
 Simulation (3.5.3 gamma = x, 3.5.4 gamma = t): training samples at 0.2 Hz (gamma = x) or 3 Hz
-(gamma = t), validation at 10 Hz, over all repetitions of the session; the naive GP trained
+(gamma = t), validation at 10 Hz less the training samples, over all repetitions of the session; the naive GP trained
 per axis by ML-II on the training samples (:mod:`.naive`), its SE copied to the estimated-force
 prior (SE and white noise level, Algorithm 3.1 step 3); mu_m = 3 kg, deterministic m, d, k; x_d {1e-6, (0.2 0.2)} (x) or {1e-6, (0.3)} (t);
 sigma_v^2 = 1e-4; SMSE and MSLL over a grid of mu_d x mu_k.
@@ -56,6 +56,7 @@ EXP_TRAIN_REPS = (6, 7, 8, 9, 10)
 EXP_VALID_REPS = (11, 12, 13, 14, 15)
 EXP_VALIDATION_POINTS = 200
 EXP_H = tuple(range(2, 51))
+EXP_ADMITTANCE = (5.0, 15.0)  # M, D of eq. 3.40 (section 3.6.1): the rig's law, a reference only
 NAIVE_POOL = 100
 
 
@@ -70,12 +71,25 @@ def _naive(s: TrackingSession, idx: np.ndarray, gamma: str, seed: int) -> list[N
 # ----------------------------------------------------------------------------- simulation
 
 
+def simulation_split(s: TrackingSession, idx: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Training samples at ``rate``, validation samples at VALIDATION_HZ that are not training samples.
+
+    Both grids start at the first sample, so every third 3 Hz and every 0.2 Hz training sample is
+    also a 10 Hz sample: predicting a training target measures no generalisation, and there an
+    ML-II fit whose noise collapsed (interpolating) scores a log loss its noise level buys, not
+    its prediction (an MSLL advantage of 0.08 for the naive GP on one axis of seed 2, uniform
+    over the EMV grid).
+    """
+    tr = downsample(s.t, idx, rate)
+    va = downsample(s.t, idx, VALIDATION_HZ)
+    return tr, np.setdiff1d(va, tr, assume_unique=True)
+
+
 def simulation_grid(s: TrackingSession, gamma: str, grid_d=GRID_D, grid_k=GRID_K, seed: int = 0) -> dict:
     """SMSE and MSLL of the Bayesian model over the EMV grid, and of the naive GP (Figs. 3.5, 3.7)."""
     rate, xd = SIM[gamma]
     all_idx = s.select(s.repetitions)
-    tr = downsample(s.t, all_idx, rate)
-    va = downsample(s.t, all_idx, VALIDATION_HZ)
+    tr, va = simulation_split(s, all_idx, rate)
     naive = _naive(s, tr, gamma, seed)
     u_tr, u_va = s.u[tr], s.u[va]
     nm, nv = zip(*(n.predict(_inputs(s, va, axis, gamma).xibar) for axis, n in enumerate(naive)))
@@ -228,7 +242,7 @@ def experiment(s: TrackingSession, repeats: int = 100, hs=EXP_H, seed: int = 0, 
             raise ValueError(f"{s.path}: {scenario} regions: only {cand.size} training candidates "
                              f"(need {max(hs)})")
         naive = _naive(s, _uniform(cand, naive_pool), "xv", seed)
-        curves = []
+        curves, refs = [], []
         for rep in EXP_VALID_REPS:
             rep_idx = s.select([rep])
             if q_valid is not None:
@@ -237,6 +251,25 @@ def experiment(s: TrackingSession, repeats: int = 100, hs=EXP_H, seed: int = 0, 
             fx = _fixed(s, cand, valid, naive)
             orders = np.array([rng.permutation(cand.size) for _ in range(repeats)])
             curves.append(_smse_curves(fx, s.u[cand], s.u[valid], orders, hs))
+            refs.append(_references(s, cand, valid, fx, naive))
         c = np.concatenate(curves)
-        out[scenario] = {"mean": c.mean(0).tolist(), "sd": c.std(0).tolist(), "candidates": int(cand.size)}
+        out[scenario] = {"mean": c.mean(0).tolist(), "sd": c.std(0).tolist(), "candidates": int(cand.size),
+                         "references": {k: float(np.mean([r[k] for r in refs])) for k in refs[0]}}
     return out
+
+
+def _references(s: TrackingSession, cand: np.ndarray, valid: np.ndarray, fx: _Fixed, naive: list[NaiveGP]) -> dict:
+    """What the data of one validation repetition support, beside the curve (docs/chapter3.md).
+
+    ``smse_all_candidates``: the Bayesian model trained on every candidate (h = all);
+    ``smse_naive``: the estimated-force prior's naive GP (ML-II on up to NAIVE_POOL candidates);
+    ``smse_admittance``: the rig's own law u = M x'' + D x' (eq. 3.40): the force is a function
+    of the state, so what the curve misses is information the training region lacks, not noise.
+    """
+    u_v = s.u[valid]
+    all_orders = np.arange(cand.size)[None, :]
+    naive_mean = np.stack([n.predict(_inputs(s, valid, a, "xv").xibar)[0] for a, n in enumerate(naive)], 1)
+    m, d = EXP_ADMITTANCE
+    return {"smse_all_candidates": float(_smse_curves(fx, s.u[cand], u_v, all_orders, [cand.size])[0, 0]),
+            "smse_naive": metrics.smse(u_v, naive_mean),
+            "smse_admittance": metrics.smse(u_v, m * s.ddx[valid] + d * s.dx[valid])}
