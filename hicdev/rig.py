@@ -33,11 +33,14 @@ class EmulatedRig:
 
     ``instructions`` (HOST:PORT): also listen there for a controller in another
     process telling the participant what to do (:class:`InstructionListener`);
-    ``self.listener`` is then that listener, else None.
+    ``self.listener`` is then that listener, else None. ``bus``: serve on this
+    bus, already open (the emulator process's end of its socket pair), instead
+    of opening ``bus_url``.
     """
 
     def __init__(self, config: RigConfig, bus_url: str | None = None, lockstep: bool = False,
-                 participant=None, start_thread: bool = True, instructions: str | None = None):
+                 participant=None, start_thread: bool = True, instructions: str | None = None,
+                 bus=None):
         from hicdev.emulators.linear_axes import LinearAxesSim
         from hicdev.emulators.node import LockstepHost, ThreadedHost
 
@@ -49,9 +52,9 @@ class EmulatedRig:
             p = self.sim.participant
             self.listener = InstructionListener(instructions, self.sim.inbox, getattr(p, "validate", None),
                                                 seed=config.emulator.seed, participant=type(p).__name__)
-        hub = lockstep and parse_bus(url).interface in ("virtual", "hicdev-lockstep")
+        hub = bus is None and lockstep and parse_bus(url).interface in ("virtual", "hicdev-lockstep")
         try:
-            bus = open_bus(url, lockstep=hub)
+            bus = open_bus(url, lockstep=hub) if bus is None else bus
         except BaseException:
             self._close_listener()
             raise
@@ -62,6 +65,10 @@ class EmulatedRig:
             if start_thread:
                 self.host.start()
         self.sim.power_on()
+
+    @property
+    def participant(self):
+        return self.sim.participant
 
     def _close_listener(self) -> None:
         if self.listener is not None:
@@ -74,22 +81,37 @@ class EmulatedRig:
 
 
 class LinearAxesRig:
-    """Drivers of the linear-axes rig on one port; ``axes`` = [x1, x2], ``force`` = the JR3."""
+    """Drivers of the linear-axes rig on one port; ``axes`` = [x1, x2], ``force`` = the JR3.
+
+    An emulated rig's emulators run in this process (the lockstep hub, or a
+    thread in real time) or, with ``emulator_process``, in a child process on
+    a socket pair (hicdev/emulator_process.py); None: a child in real time,
+    this process in lockstep (docs/real-time.md).
+    """
 
     def __init__(self, config: RigConfig, lockstep: bool = False, participant=None,
-                 emulate: bool | None = None):
+                 emulate: bool | None = None, emulator_process: bool | None = None):
         self.config = config
         self.lockstep = lockstep
         self.emulate = config.rig.emulated if emulate is None else emulate
         self.events: list[DeviceEvent] = []
         self.event_sinks: list = []
-        self.emulator: EmulatedRig | None = None
+        self.emulator = None  # EmulatedRig, EmulatorProcess or None
         self.link: ParticipantLink | None = None
+        self.port = None
         spec = parse_bus(config.rig.bus)
-        hub = lockstep and self.emulate and spec.interface == "virtual"
-        self.port = CanPort(open_bus(spec, lockstep=hub))
+        in_child = self.emulate and (not lockstep if emulator_process is None else emulator_process)
+        if in_child:
+            from hicdev.emulator_process import EmulatorProcess
+
+            self.emulator = EmulatorProcess(config, lockstep=lockstep, participant=participant)
+            bus = self.emulator.bus
+        else:
+            hub = lockstep and self.emulate and spec.interface == "virtual"
+            bus = open_bus(spec, lockstep=hub)
+        self.port = CanPort(bus)
         try:
-            if self.emulate:
+            if self.emulate and not in_child:
                 self.emulator = EmulatedRig(config, lockstep=lockstep, participant=participant)
             elif config.rig.participant_link:
                 # Before any device is enabled: no listening emulator, no session.
@@ -110,7 +132,7 @@ class LinearAxesRig:
             self.force = Jr3Sensor(self.port, j.node_id, "jr3",
                                    id_map=id_map_named(j.firmware),
                                    cutoff_hz=j.cutoff_hz, sync_period_s=config.period, events=self._event)
-            if self.emulator is not None:
+            if isinstance(self.emulator, EmulatedRig):
                 # Validation only: the unperturbed twins and true impedances of an emulated rig.
                 from hicdev.emulators.ground_truth import ground_truth_for
 
@@ -129,7 +151,7 @@ class LinearAxesRig:
     def participant(self):
         """The emulated participant, the link to one in another process, or None (a real person)."""
         if self.emulator is not None:
-            return self.emulator.sim.participant
+            return self.emulator.participant
         return self.link
 
     def _event(self, ev: DeviceEvent) -> None:

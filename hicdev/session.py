@@ -60,7 +60,8 @@ class Session:
     def __init__(self, config: RigConfig, *, lockstep: bool = True, seed: int | None = None,
                  out: str | Path | None = None, participant=None, command: str = "",
                  fifo_priority: int = 0, extra_metadata: dict | None = None, recorder=None,
-                 background_recorder: bool = True, live=None, lsl: bool = False):
+                 background_recorder: bool = True, live=None, lsl: bool = False,
+                 emulator_process: bool | None = None):
         if lockstep and not (config.rig.emulated or config.rig.emulator_peer):
             # Lockstep sends SYNC as fast as answers come: never at real drives.
             raise ConfigError(f"{config.source or '<rig>'}: rig.emulated: lockstep runs need an emulated rig "
@@ -105,7 +106,10 @@ class Session:
             self.recorder = self.live = LiveTee(self.recorder, publishers)
             frame_taps.append(self.live.frame)
         try:
-            self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant)
+            # An emulated rig's emulators: in a child process in real time, so that their
+            # physics never hold this process's GIL; here in lockstep (docs/real-time.md).
+            self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant,
+                                     emulator_process=emulator_process)
         except BaseException:
             if self.recorder is not None:  # no rig, no recording: leave no writer process behind
                 self._discard_recording()
@@ -263,7 +267,8 @@ def estop_on_signals(safety: SafetySupervisor):
 
 def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True, seed: int | None = None,
                    out=None, participant=None, command: str = "", fifo_priority: int = 0,
-                   stop_after_safety: float = 0.1, on_session=None, status=None, live=None, lsl: bool = False):
+                   stop_after_safety: float = 0.1, on_session=None, status=None, live=None, lsl: bool = False,
+                   emulator_process: bool | None = None):
     """An admittance session: bring up, run ``duration`` s (or until a stop), close. Returns the session.
 
     ``on_session(session)`` is called before bring-up (the CLI hooks its E-stop key there);
@@ -272,7 +277,8 @@ def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True,
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ConfigError(f"--duration: must be a finite number of seconds > 0, got {duration!r}")
     sess = Session(config, lockstep=lockstep, seed=seed, out=out, participant=participant,
-                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority, live=live, lsl=lsl)
+                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority, live=live, lsl=lsl,
+                   emulator_process=emulator_process)
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
     with estop_on_signals(sess.safety):
         try:

@@ -89,3 +89,19 @@ def wire(request):
     w = Wire(request.param)
     yield w
     w.close()
+
+
+@pytest.fixture(params=[False, True], ids=["emulator-here", "emulator-process"])
+def emulator_placement(request):
+    """Run a test with the emulated rig in this process (the lockstep hub), then in its own process.
+
+    The safety tests use it (issue 17): every stop must also hold when the emulator is a
+    separate process on a socket pair, as it is by default in real time.
+    """
+    import rigtools
+
+    rigtools.PLACEMENT["process"] = request.param
+    try:
+        yield request.param
+    finally:
+        rigtools.PLACEMENT["process"] = False

@@ -41,3 +41,13 @@ class Probe:
                 self.also(t)
 
         loop.on_cycle_end = hook
+
+
+#: where the emulators of the sessions built by emulated_session_kwargs() run; the
+#: ``emulator_placement`` fixture (conftest.py) runs a test once per placement
+PLACEMENT = {"process": False}
+
+
+def emulator_process() -> bool:
+    """True: the session's emulators run in their own process (hicdev/emulator_process.py)."""
+    return PLACEMENT["process"]

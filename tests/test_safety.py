@@ -10,13 +10,17 @@ import pytest
 from hicdev.devices import DeviceError
 from hicdev.models.hand import PassiveHand
 from hicdev.session import Session, estop_on_signals
-from rigtools import Probe, rig_config
+from rigtools import Probe, emulator_process, rig_config
+
+# Each test runs with the emulator here and in its own process (conftest.py).
+pytestmark = pytest.mark.usefixtures("emulator_placement")
 
 ENABLED = "OPERATION ENABLED"
 
 
 def session(hand=None, cfg=None, **kw):
-    sess = Session(cfg or rig_config(), lockstep=True, seed=2, participant=hand or PassiveHand(), **kw)
+    sess = Session(cfg or rig_config(), lockstep=True, seed=2, participant=hand or PassiveHand(),
+                   emulator_process=emulator_process(), **kw)
     return sess
 
 
@@ -283,6 +287,7 @@ def test_drives_brake_by_themselves_when_the_controller_goes_silent():
             sess.rig.port.poll(0.0)
         drives = sess.rig.emulator.sim.drives
         assert all(d.state != ENABLED for d in drives)
+        sess.rig.port.poll(0.0)  # an emulator in another process: what it sent before answering is here now
         assert all(d.nmt_state == 0x7F for d in drives)  # pre-operational: set-points no longer apply
         assert any(e[:2] == bytes((0x30, 0x81)) for e in emcy)  # EMCY 0x8130 heartbeat error
     finally:

@@ -12,7 +12,10 @@ import pytest
 
 from hicdev.models.hand import PassiveHand
 from hicdev.session import Session
-from rigtools import rig_config
+from rigtools import emulator_process, rig_config
+
+# Each test runs with the emulator here and in its own process (conftest.py).
+pytestmark = pytest.mark.usefixtures("emulator_placement")
 
 V_START = 0.3   # m/s when the event is raised
 
@@ -22,7 +25,8 @@ class Moving:
 
     def __init__(self, **cfg):
         self.cfg = rig_config(limits={"max_force": 5000.0, "max_velocity": 50.0}, **cfg)
-        self.sess = Session(self.cfg, lockstep=True, seed=4, participant=PassiveHand(mass=0.0, push=(8.0, 0.0)))
+        self.sess = Session(self.cfg, lockstep=True, seed=4, participant=PassiveHand(mass=0.0, push=(8.0, 0.0)),
+                            emulator_process=emulator_process())
         self.rows = []  # (t, true x1 velocity, drive state, stopped)
         self.sess.bring_up()
         app = self.sess.admittance_app()

@@ -104,21 +104,26 @@ class ParticipantLink:
             raise LinkError(f"participant link {address}: cannot connect ({exc.strerror or exc}): start the "
                             f"emulator with `hicdev emulate ... --instructions {address}` first") from None
         link = cls(address, sock, timeout)
+        link.hello(seed)
+        return link
+
+    def hello(self, seed: int) -> None:
+        """Greet the emulator; refuse one whose seed is not the session's (closes the link then)."""
+        address = self.address
         try:
-            reply = link._request({"hello": 1, "seed": int(seed)})
+            reply = self._request({"hello": 1, "seed": int(seed)})
             if not reply.get("ok"):
                 raise LinkError(f"participant link {address}: the emulator refused the session: "
                                 f"{reply.get('error', reply)}")
-            link.participant = str(reply.get("participant", ""))
-            link.emulator_seed = reply.get("seed")
-            if link.emulator_seed != int(seed):
-                raise LinkError(f"participant link {address}: the emulator runs seed {link.emulator_seed}, this "
+            self.participant = str(reply.get("participant", ""))
+            self.emulator_seed = reply.get("seed")
+            if self.emulator_seed != int(seed):
+                raise LinkError(f"participant link {address}: the emulator runs seed {self.emulator_seed}, this "
                                 f"session's emulator seed is {int(seed)}: start it with `hicdev emulate ... "
                                 f"--seed {int(seed)}` (or run the session with that seed)")
         except BaseException:
-            link.close()
+            self.close()
             raise
-        return link
 
     def instruct(self, instruction: dict) -> None:
         """Tell the emulated participant; returns when it is queued for the emulator's next cycle."""
@@ -163,7 +168,7 @@ class InstructionListener:
     """
 
     def __init__(self, address: str, inbox: deque, validate: Callable[[dict], None] | None,
-                 seed: int, participant: str = ""):
+                 seed: int, participant: str = "", conn: socket.socket | None = None):
         self.address = address
         self.inbox = inbox
         self.validate = validate
@@ -172,14 +177,30 @@ class InstructionListener:
         self.received = 0
         self.error: BaseException | None = None
         self._stop = threading.Event()
-        host, port = parse_address(address)
-        try:
-            self._server = socket.create_server((host, port))
-        except OSError as exc:
-            raise LinkError(f"cannot listen for instructions on {address}: {exc.strerror or exc}") from None
-        self._server.settimeout(0.2)  # so close() is noticed
-        self._thread = threading.Thread(target=self._serve, name="hicdev-participant-link", daemon=True)
+        self._server = None
+        if conn is None:
+            host, port = parse_address(address)
+            try:
+                self._server = socket.create_server((host, port))
+            except OSError as exc:
+                raise LinkError(f"cannot listen for instructions on {address}: {exc.strerror or exc}") from None
+            self._server.settimeout(0.2)  # so close() is noticed
+        serve = self._serve if conn is None else lambda: self._serve_one(conn)
+        self._thread = threading.Thread(target=serve, name="hicdev-participant-link", daemon=True)
         self._thread.start()
+
+    @classmethod
+    def on_socket(cls, conn: socket.socket, inbox: deque, validate, seed: int,
+                  participant: str = "") -> "InstructionListener":
+        """Serve the one controller already connected on ``conn`` (a socket pair to the parent process)."""
+        return cls("socket pair", inbox, validate, seed, participant, conn=conn)
+
+    def _serve_one(self, conn: socket.socket) -> None:
+        try:
+            with conn:
+                self._session(conn)
+        except BaseException as exc:
+            self.error = exc
 
     def _serve(self) -> None:
         try:
@@ -198,7 +219,8 @@ class InstructionListener:
             self.error = exc
 
     def _session(self, conn: socket.socket) -> None:
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if conn.family in (socket.AF_INET, socket.AF_INET6):
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.settimeout(0.2)
         buf = b""
         while not self._stop.is_set():
@@ -249,8 +271,9 @@ class InstructionListener:
 
     def close(self) -> None:
         self._stop.set()
-        try:
-            self._server.close()
-        except OSError:
-            pass
+        if self._server is not None:
+            try:
+                self._server.close()
+            except OSError:
+                pass
         self._thread.join(2.0)

@@ -1,0 +1,289 @@
+"""An emulated rig in its own process, started and stopped by the controller's session.
+
+The default for real-time sessions on an emulated rig (docs/real-time.md): the
+emulators' Python physics run under another interpreter's GIL, so they never
+delay the controller's deadline. The child is an ordinary :class:`EmulatedRig`
+(any rig's simulation on a bus) whose bus is one end of a socket pair
+(hicdev/wire/pair.py); the controller's port holds the other end.
+
+- The participant's instructions: the participant link's protocol
+  (hicdev/wire/participant_link.py: hello with the seed, then acknowledged
+  instructions) over a second socket pair; :attr:`participant` is the link.
+- Inspection: :attr:`sim` is a proxy of the child's simulation (attributes
+  read and set, methods called, in wire order with the frames: a request sent
+  after a frame is handled after it). The safety tests read the emulated
+  drives' true state through it; a real rig has no such thing.
+- Life: :meth:`close` stops the child and waits for it (then kills it). A
+  controller that dies or is killed closes its end of the pair; the child
+  reads end-of-file and exits. The child runs in its own session, so a
+  terminal's Ctrl-C reaches only the controller, which stops the rig (the
+  emulated drives keep answering during the stop ramp) and then closes us.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import socket
+import subprocess
+import sys
+from typing import Any
+
+from hicdev.devices import DeviceError
+from hicdev.wire.pair import PairBus, PeerGone, socket_pair
+from hicdev.wire.participant_link import InstructionListener, ParticipantLink
+
+START_TIMEOUT = 30.0   # s for the child to import and power on (a busy 2-core machine)
+CLOSE_TIMEOUT = 5.0
+REQUEST_TIMEOUT = 10.0
+
+
+class EmulatorProcessError(DeviceError):
+    """The emulator process failed to start, refused a request, or is gone; the text says which."""
+
+
+def _plain(v) -> bool:
+    """Whether a value crosses as a copy; anything else (objects, and mutable containers, whose items
+    a caller may set) crosses as a :class:`Remote`."""
+    if v is None or isinstance(v, (bool, int, float, complex, str, bytes)):
+        return True
+    if isinstance(v, tuple):
+        return all(_plain(x) for x in v)
+    return type(v).__module__ == "numpy" and getattr(v, "ndim", None) == 0  # numpy scalars
+
+
+class Remote:
+    """A proxy of an object in the emulator process, by its path from the rig (attribute names, indices)."""
+
+    __slots__ = ("_proc", "_path")
+
+    def __init__(self, proc: "EmulatorProcess", path: tuple):
+        object.__setattr__(self, "_proc", proc)
+        object.__setattr__(self, "_path", path)
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return self._proc._get(self._path + (name,))
+
+    def __setattr__(self, name: str, value) -> None:
+        self._proc._ask(("set", self._path + (name,), value))
+
+    def __getitem__(self, i: int):
+        return self._proc._get(self._path + ((i,),))
+
+    def __setitem__(self, i: int, value) -> None:
+        self._proc._ask(("setitem", self._path, i, value))
+
+    def __len__(self) -> int:
+        return self._proc._ask(("len", self._path))
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def __call__(self, *args, **kwargs):
+        return self._proc._value(self._path, self._proc._ask(("call", self._path, args, kwargs)))
+
+    def __repr__(self) -> str:
+        return f"<emulator process object {'.'.join(map(str, self._path))}>"
+
+
+def _resolve(root, path: tuple):
+    obj = root
+    for step in path:
+        obj = obj[step[0]] if isinstance(step, tuple) else getattr(obj, step)
+    return obj
+
+
+class EmulatorProcess:
+    """The emulators of ``config`` served by a child process; ``bus`` is the controller's end.
+
+    ``participant`` (a Participant model, pickled to the child) replaces the
+    rig file's; ``lockstep``: the child's timers run on simulated time (the
+    safety tests use this to run in this mode deterministically).
+    """
+
+    def __init__(self, config, *, lockstep: bool = False, participant=None, start_timeout: float = START_TIMEOUT):
+        can_ours, can_theirs = socket_pair()
+        link_ours, link_theirs = socket.socketpair()
+        fds = (can_theirs.fileno(), link_theirs.fileno())
+        self._proc = subprocess.Popen([sys.executable, "-m", "hicdev.emulator_process", *map(str, fds)],
+                                      pass_fds=fds, stdin=subprocess.DEVNULL, start_new_session=True)
+        can_theirs.close()
+        link_theirs.close()
+        self.pid = self._proc.pid
+        self.bus = PairBus(can_ours, "emulator process", on_control=self._notice)
+        self.participant: ParticipantLink | None = None
+        self.ground_truth = None  # no consistent fork of a simulation in another process
+        self.error: str | None = None  # what the child reported after start, if anything
+        self.child_cpu_s = 0.0
+        self.closed = False
+        try:
+            reply = self._request(("start", config, participant, lockstep), start_timeout)
+            if reply[0] != "ready":
+                raise EmulatorProcessError(f"the emulator process could not start: {reply[1]}")
+            self.info: dict = reply[1]
+            self.participant = ParticipantLink("emulator process", link_ours)
+            self.participant.hello(config.emulator.seed)
+        except BaseException:
+            link_ours.close()
+            self.close()
+            raise
+        self.sim = Remote(self, ("sim",))
+
+    # -- requests ----------------------------------------------------------
+    def _notice(self, msg) -> None:
+        """A control message nobody waits for: the child's report of a failure."""
+        if msg[0] == "error":
+            self.error = msg[1]
+
+    def _request(self, msg, timeout: float = REQUEST_TIMEOUT):
+        try:
+            return self.bus.request(msg, timeout)
+        except PeerGone:
+            raise EmulatorProcessError(f"the emulator process (pid {self.pid}) is gone"
+                                       f"{self._exit_text()}") from None
+        except TimeoutError:
+            raise EmulatorProcessError(f"the emulator process (pid {self.pid}) did not answer within "
+                                       f"{timeout:g} s") from None
+
+    def _exit_text(self) -> str:
+        try:
+            code = self._proc.wait(1.0)
+        except subprocess.TimeoutExpired:
+            return ""
+        return f" (exit status {code})"
+
+    def _ask(self, msg):
+        reply = self._request(msg)
+        if reply[0] == "raise":
+            kind, text = reply[1], reply[2]
+            exc = {"AttributeError": AttributeError, "IndexError": IndexError, "TypeError": TypeError,
+                   "ValueError": ValueError, "KeyError": KeyError}.get(kind, EmulatorProcessError)
+            raise exc(f"in the emulator process: {text}")
+        return reply[1] if reply[0] == "value" else reply
+
+    def _value(self, path: tuple, reply):
+        return Remote(self, path) if reply == ("ref",) else reply
+
+    def _get(self, path: tuple):
+        return self._value(path, self._ask(("get", path)))
+
+    def freeze_physics(self) -> None:
+        """From now on every SYNC is answered without advancing the physics (the benchmark's bare responder)."""
+        self._ask(("freeze",))
+
+    # -- life --------------------------------------------------------------
+    def close(self) -> None:
+        """Stop the child and wait for it (kill it after CLOSE_TIMEOUT). Idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        if self.participant is not None:
+            self.participant.close()
+        try:
+            if self._proc.poll() is None:
+                reply = self.bus.request(("close",), CLOSE_TIMEOUT)
+                if reply[0] == "closed":
+                    self.child_cpu_s = reply[1]
+        except (PeerGone, TimeoutError, OSError):
+            pass
+        finally:
+            self.bus.shutdown()
+            try:
+                self._proc.wait(CLOSE_TIMEOUT)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+
+
+# -- the child ------------------------------------------------------------------
+class _Server:
+    """Answers the controller's control messages on the emulator host's thread, between frames."""
+
+    def __init__(self, emu, bus: PairBus):
+        self.emu = emu
+        self.bus = bus
+
+    def __call__(self, msg) -> None:
+        try:
+            reply = self._answer(msg)
+        except Exception as exc:
+            reply = ("raise", type(exc).__name__, str(exc))
+        self.bus.send_control(reply)
+
+    def _answer(self, msg):
+        op = msg[0]
+        if op == "get":
+            v = _resolve(self.emu, msg[1])
+            return ("value", v) if _plain(v) else ("ref",)
+        if op == "set":
+            *head, last = msg[1]
+            setattr(_resolve(self.emu, tuple(head)), last, msg[2])
+            return ("value", None)
+        if op == "setitem":
+            _resolve(self.emu, msg[1])[msg[2]] = msg[3]
+            return ("value", None)
+        if op == "len":
+            return ("value", len(_resolve(self.emu, msg[1])))
+        if op == "call":
+            v = _resolve(self.emu, msg[1])(*msg[2], **msg[3])
+            return ("value", v) if _plain(v) else ("ref",)
+        if op == "freeze":
+            _freeze(self.emu.sim)
+            return ("value", None)
+        if op == "close":
+            self.emu.host._stop.set()
+            ru = resource.getrusage(resource.RUSAGE_SELF)
+            return ("closed", ru.ru_utime + ru.ru_stime)
+        raise ValueError(f"unknown request {op!r}")
+
+
+def _freeze(sim) -> None:
+    """SYNC answered by every node (latch, publish) with no physics and no participant in between."""
+    nodes = sim.nodes
+
+    def on_sync() -> None:
+        for node in nodes:
+            node.sync_latch()
+        sim.cycles += 1
+        sim.t = sim.cycles * sim._period()
+        for node in nodes:
+            node.sync_publish()
+
+    sim.on_sync = on_sync
+
+
+def _child(can_fd: int, link_fd: int) -> int:
+    from hicdev.rig import EmulatedRig
+
+    bus = PairBus(socket.socket(fileno=can_fd), "controller")
+    link = socket.socket(fileno=link_fd)
+    try:
+        op, config, participant, lockstep = bus.wait_control(None)
+    except (PeerGone, ValueError):
+        return 0
+    try:
+        emu = EmulatedRig(config, bus=bus, lockstep=lockstep, participant=participant, start_thread=False)
+    except Exception as exc:
+        bus.send_control(("error", f"{type(exc).__name__}: {exc}"))
+        return 1
+    p = emu.sim.participant
+    listener = InstructionListener.on_socket(link, emu.sim.inbox, getattr(p, "validate", None),
+                                             seed=config.emulator.seed, participant=type(p).__name__)
+    bus.on_control = _Server(emu, bus)
+    bus.send_control(("ready", {"pid": os.getpid(), "participant": type(p).__name__}))
+    emu.host.serve_forever()  # until "close", or end-of-file: the controller is gone
+    error = emu.host.error
+    if error is not None and not isinstance(error, PeerGone):
+        try:
+            bus.send_control(("error", f"{type(error).__name__}: {error}"))
+        except Exception:
+            pass
+    listener.close()
+    emu.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_child(int(sys.argv[1]), int(sys.argv[2])))

@@ -1,0 +1,176 @@
+"""A CAN bus between two processes: one Unix ``SOCK_SEQPACKET`` socket pair, one packet per frame.
+
+A real-time session on an emulated rig serves the emulators in a child
+process (hicdev/emulator_process.py) so that their Python physics never hold
+the controller's GIL. The two ends of this bus are the controller's port and
+the child's emulator host. Why this transport (numbers in docs/real-time.md,
+``bench/bench_transport.py``): a frame crosses in one system call each way with
+no thread in between (python-can's virtual bus needs both ends in one process,
+python-can-remote a websocket server, udp_multicast a multicast route and a
+group no other session uses); the kernel keeps packet boundaries and order;
+and when one process dies the other reads end-of-file at once, so an emulator
+whose controller was killed notices and exits.
+
+Two kinds of packet share the socket, in order:
+
+- a frame: ``<BIB8s``: kind 0, arbitration id with python-can's flag bits
+  (extended, remote, error), DLC, data;
+- a control message: kind 1 and a pickled object. The emulator process takes
+  its start-up, inspection requests and shutdown this way, in wire order with
+  the frames: a request sent after a frame is handled after that frame.
+
+Only two processes that trust each other (a parent and the child it started)
+hold the ends; the pickles never come from anywhere else.
+"""
+
+from __future__ import annotations
+
+import collections
+import pickle
+import select
+import socket
+import struct
+import time
+from typing import Any, Callable
+
+import can
+
+from hicdev.wire.frames import data_frame
+
+FRAME, CONTROL = 0, 1
+_FRAME = struct.Struct("<BIB8s")
+_EXT, _RTR, _ERR = 1 << 29, 1 << 30, 1 << 31
+_ID = (1 << 29) - 1
+MAX_PACKET = 1 << 20
+SEND_TIMEOUT = 2.0  # s a full socket may block a send before the peer counts as stuck
+
+
+class PeerGone(can.CanOperationError):
+    """The process at the other end closed its end (it exited, or was killed)."""
+
+
+def socket_pair() -> tuple[socket.socket, socket.socket]:
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    for s in (a, b):  # room for bursts (bring-up, a stalled reader) without blocking the sender
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    return a, b
+
+
+class PairBus(can.BusABC):
+    """One end of the pair as a python-can bus.
+
+    ``on_control(obj)`` is called (on the receiving thread, between frames)
+    for each control message that :meth:`request` is not waiting for.
+    """
+
+    def __init__(self, sock: socket.socket, channel: str = "pair",
+                 on_control: Callable[[Any], None] | None = None, **kwargs):
+        self._sock = sock
+        self.on_control = on_control
+        self.channel_info = f"socket pair ({channel})"
+        self._pending: collections.deque[can.Message] = collections.deque()  # frames read while awaiting a reply
+        self._peer = channel
+        self._buf = bytearray(MAX_PACKET)
+        self._view = memoryview(self._buf)
+        super().__init__(channel=channel, **kwargs)
+
+    # -- packets ---------------------------------------------------------
+    def _read(self, timeout: float | None) -> memoryview | None:
+        """The next packet, a view of the receive buffer valid until the next read; None on timeout."""
+        sock = self._sock
+        sock.settimeout(timeout)
+        try:
+            n = sock.recv_into(self._buf)  # recv(MAX_PACKET) would allocate (and fault in) 1 MiB per frame
+        except (BlockingIOError, TimeoutError):
+            return None
+        except OSError as exc:
+            raise PeerGone(f"{self._peer}: the other process is gone ({exc})") from None
+        if not n:
+            raise PeerGone(f"{self._peer}: the other process closed the bus (it exited or was killed)")
+        return self._view[:n]
+
+    def _write(self, pkt: bytes) -> None:
+        sock = self._sock
+        try:
+            sock.send(pkt)
+            return
+        except BlockingIOError:  # the socket is in non-blocking mode after recv(0) and is full
+            if not select.select((), (sock,), (), SEND_TIMEOUT)[1]:
+                raise can.CanOperationError(f"{self._peer}: the other process took no frame "
+                                            f"for {SEND_TIMEOUT:g} s") from None
+            self._write(pkt)
+        except OSError as exc:
+            raise PeerGone(f"{self._peer}: the other process is gone ({exc})") from None
+
+    @staticmethod
+    def _decode(pkt) -> can.Message:
+        _, aid, dlc, data = _FRAME.unpack(pkt)
+        if not aid & (_EXT | _RTR | _ERR):  # the common case, without can.Message's checks
+            msg = data_frame(aid, data[:dlc])
+            msg.timestamp = time.time()
+            return msg
+        return can.Message(timestamp=time.time(), arbitration_id=aid & _ID, is_extended_id=bool(aid & _EXT),
+                           is_remote_frame=bool(aid & _RTR), is_error_frame=bool(aid & _ERR), dlc=dlc,
+                           data=data[:dlc] if not aid & _RTR else None, check=False)
+
+    # -- python-can ------------------------------------------------------
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        aid = msg.arbitration_id
+        if msg.is_extended_id:
+            aid |= _EXT
+        if msg.is_remote_frame:
+            aid |= _RTR
+        if msg.is_error_frame:
+            aid |= _ERR
+        self._write(_FRAME.pack(FRAME, aid, msg.dlc, bytes(msg.data)))
+
+    def _recv_internal(self, timeout: float | None):
+        if self._pending:
+            return self._pending.popleft(), True
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            pkt = self._read(left)
+            if pkt is None:
+                return None, True
+            if pkt[0] == FRAME:
+                return self._decode(pkt), True
+            self._control(pickle.loads(pkt[1:]))
+            if left == 0.0:
+                return None, True
+
+    def _control(self, obj: Any) -> None:
+        if self.on_control is not None:
+            self.on_control(obj)
+
+    # -- control messages -------------------------------------------------
+    def send_control(self, obj: Any) -> None:
+        self._write(bytes((CONTROL,)) + pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def wait_control(self, timeout: float | None) -> Any:
+        """The next control message (frames read meanwhile are kept for recv()); TimeoutError if none."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            pkt = self._read(left)
+            if pkt is None:
+                raise TimeoutError(f"{self._peer}: no answer within {timeout:g} s")
+            if pkt[0] == FRAME:
+                self._pending.append(self._decode(pkt))
+            else:
+                return pickle.loads(pkt[1:])
+
+    def request(self, obj: Any, timeout: float | None = 10.0) -> Any:
+        """Send a control message and return the peer's answer (the next control message)."""
+        self.send_control(obj)
+        return self.wait_control(timeout)
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        try:
+            self._sock.close()
+        except OSError:
+            pass
