@@ -23,6 +23,7 @@ delay the controller's deadline. The child is an ordinary :class:`EmulatedRig`
 from __future__ import annotations
 
 import os
+import pickle
 import resource
 import socket
 import subprocess
@@ -119,7 +120,13 @@ class EmulatorProcess:
         self.child_cpu_s = 0.0
         self.closed = False
         try:
-            reply = self._request(("start", config, participant, lockstep), start_timeout)
+            try:
+                start = pickle.dumps(("start", config, participant, lockstep))
+            except (pickle.PicklingError, AttributeError, TypeError) as exc:
+                raise EmulatorProcessError(f"the participant {type(participant).__name__} cannot be sent to the "
+                                           f"emulator process ({exc}); run its emulators here "
+                                           "(emulator_process=False)") from None
+            reply = self._request(pickle.loads(start), start_timeout)
             if reply[0] != "ready":
                 raise EmulatorProcessError(f"the emulator process could not start: {reply[1]}")
             self.info: dict = reply[1]

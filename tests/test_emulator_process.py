@@ -1,0 +1,141 @@
+"""The emulated rig in its own process (issue 17, item 1): the default in real time, never left behind.
+
+The child is started and stopped by the session (hicdev/emulator_process.py) on a socket-pair bus
+(hicdev/wire/pair.py); these tests check the bus, the life cycle on every way out (close, a failed
+start, the controller killed), the participant's instructions, and the old thread option.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from hicdev.config import load_rig
+from hicdev.emulator_process import EmulatorProcess, EmulatorProcessError
+from hicdev.models.hand import PassiveHand
+from hicdev.session import Session, run_admittance
+from hicdev.wire.pair import PairBus, PeerGone, socket_pair
+from rigtools import RIG
+
+ROOT = Path(__file__).resolve().parents[1]
+ARM_RIG = ROOT / "rigs" / "linear-axes-arm.toml"
+SLACK = float(os.environ.get("HICDEV_TIME_SLACK", "1"))
+
+
+def gone(pid: int, timeout: float) -> bool:
+    """Whether process ``pid`` has exited (or is a zombie no one reaped yet) within ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (FileNotFoundError, ProcessLookupError):
+            return True
+        if state in ("Z", "X"):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_the_pair_bus_carries_frames_in_order_with_their_flags_and_ends_when_a_side_closes():
+    a, b = socket_pair()
+    ours, theirs = PairBus(a, "a"), PairBus(b, "b")
+    sent = [can.Message(arbitration_id=0x181, data=b"\x01\x02", is_extended_id=False),
+            can.Message(arbitration_id=0x1ABCDE, data=bytes(range(8)), is_extended_id=True),
+            can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=1, is_extended_id=False),
+            can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)]
+    for m in sent:
+        ours.send(m)
+    got = [theirs.recv(1.0) for _ in sent]
+    for s, g in zip(sent, got):
+        assert (g.arbitration_id, g.is_extended_id, g.is_remote_frame, g.dlc) == \
+               (s.arbitration_id, s.is_extended_id, s.is_remote_frame, s.dlc)
+        if not s.is_remote_frame:
+            assert bytes(g.data) == bytes(s.data)
+    assert theirs.recv(0.0) is None
+    # a control message is answered in order with frames; frames read while waiting are kept
+    ours.send(sent[0])
+    ours.send_control(("ping", 1))
+    assert theirs.wait_control(1.0) == ("ping", 1)
+    assert theirs.recv(0.0).arbitration_id == 0x181
+    ours.shutdown()
+    with pytest.raises(PeerGone, match="closed the bus"):
+        theirs.recv(1.0)
+    theirs.shutdown()
+
+
+def test_a_real_time_session_runs_its_emulators_in_a_child_process_that_ends_with_it(tmp_path):
+    pids = []
+    sess = run_admittance(load_rig(RIG), 0.3, lockstep=False, seed=1, out=tmp_path / "rt.mcap",
+                          on_session=lambda s: pids.append(s.rig.emulator.pid))
+    assert sess.loop.stats.cycles == 300
+    assert pids and pids[0] != os.getpid()
+    assert gone(pids[0], 5 * SLACK)
+    # lockstep stays in this process
+    with Session(load_rig(RIG), lockstep=True, seed=1) as lock:
+        assert type(lock.rig.emulator).__name__ == "EmulatedRig"
+    # and the old thread, on request (the benchmark compares it)
+    sess = run_admittance(load_rig(RIG), 0.2, lockstep=False, seed=1, emulator_process=False)
+    assert sess.loop.stats.cycles == 200
+
+
+def test_the_emulator_process_exits_when_its_controller_is_killed(tmp_path):
+    code = ("import sys, time\n"
+            "from hicdev.config import load_rig\n"
+            "from hicdev.emulator_process import EmulatorProcess\n"
+            f"emu = EmulatorProcess(load_rig({str(RIG)!r}))\n"
+            "print(emu.pid, flush=True)\n"
+            "time.sleep(60)\n")
+    ctl = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        child = int(ctl.stdout.readline())
+        assert not gone(child, 0.2)
+        ctl.send_signal(signal.SIGKILL)
+        ctl.wait(10)
+        assert gone(child, 10 * SLACK), f"emulator process {child} outlived its killed controller"
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait()
+
+
+def test_a_participant_that_cannot_be_sent_fails_the_start_and_leaves_no_process():
+    class Local(PassiveHand):  # a class defined in a function cannot be pickled to the child
+        pass
+
+    before = set(os.listdir("/proc"))
+    with pytest.raises(Exception, match="cannot be sent to the emulator process"):
+        Session(load_rig(RIG), lockstep=False, participant=Local())
+    time.sleep(0.5 * SLACK)
+    children = [p for p in set(os.listdir("/proc")) - before if p.isdigit() and not gone(int(p), 2 * SLACK)
+                and "hicdev.emulator_process" in Path(f"/proc/{p}/cmdline").read_bytes().decode(errors="replace")]
+    assert not children
+
+
+def test_instructions_reach_the_participant_in_the_child_over_the_participant_link():
+    emu = EmulatorProcess(load_rig(ARM_RIG))
+    try:
+        link = emu.participant
+        assert link.participant == "ArmParticipant" and link.emulator_seed == load_rig(ARM_RIG).emulator.seed
+        with pytest.raises(ValueError, match="unknown task 'fly'"):
+            link.instruct({"task": "fly"})
+        assert len(emu.sim.inbox) == 0
+        link.instruct({"task": "reach", "start": [0.0, 0.45], "goal": [0.05, 0.50], "duration": 0.5})
+        assert len(emu.sim.inbox) == 1
+        # the inspection proxy reads, sets and calls in the child
+        assert emu.sim.drives[0].state == "SWITCH ON DISABLED"
+        emu.sim.drives[0].cart.position = 0.01
+        assert emu.sim.drives[0].cart.position == 0.01
+        with pytest.raises(AttributeError, match="no_such"):
+            emu.sim.no_such
+    finally:
+        emu.close()
+    assert gone(emu.pid, 5 * SLACK)
+    with pytest.raises(EmulatorProcessError, match="is gone"):
+        emu.sim.cycles
