@@ -135,10 +135,11 @@ class Session:
         publishers, what = [], ""
         try:
             if live is not None:
-                from hicdev.live.foxglove import FoxglovePublisher
+                from hicdev.live.process import FoxgloveProcess
 
+                # In its own process: publishing never holds the control loop's GIL (docs/real-time.md).
                 what = f"the Foxglove WebSocket server on {live.host}:{live.port}"
-                publishers.append(FoxglovePublisher(live, name=f"hicdev {self.config.rig.name}"))
+                publishers.append(FoxgloveProcess(live, name=f"hicdev {self.config.rig.name}"))
             if lsl:
                 from hicdev.live.lsl import LslPublisher
 

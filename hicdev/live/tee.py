@@ -2,10 +2,13 @@
 
 The control thread's cost: one more frame tap (a list append per CAN frame) and,
 every ``interval`` of control time, slicing what the channels gathered since the
-last time (the recorder's own buffers, not copies of every write) into a batch
-put on a bounded queue without waiting. A publishing thread encodes and sends.
-When the queue is full (a publisher behind) the batch is dropped and counted:
-the live view loses data, the recording and the loop do not.
+last time (the recorder's own buffers, not copies of every write) into a batch.
+A publisher marked ``direct`` (the Foxglove server in its own process,
+process.py) is handed the batch right there and only pickles it into a socket;
+the others (LSL) get it through a bounded queue and a publishing thread, started
+only if there are any. When a publisher is behind (a full queue or socket) the
+batch is dropped and counted: the live view loses data, the recording and the
+loop do not.
 """
 
 from __future__ import annotations
@@ -107,9 +110,13 @@ class LiveTee:
         self._frames: list[tuple] = []
         self.frame_append = self._frames.append
         self._last = float("-inf")
+        self._direct = [p for p in self.publishers if getattr(p, "direct", False)]
+        self._threaded = [p for p in self.publishers if not getattr(p, "direct", False)]
         self._q: queue.Queue = queue.Queue(max_queue)
-        self._thread = threading.Thread(target=self._serve, name="hicdev-live", daemon=True)
-        self._thread.start()
+        self._thread = None
+        if self._threaded:
+            self._thread = threading.Thread(target=self._serve, name="hicdev-live", daemon=True)
+            self._thread.start()
 
     # -- the recorder API ------------------------------------------------
     def frame(self, t: float, arb_id: int, data: bytes, received: bool) -> None:
@@ -164,11 +171,34 @@ class LiveTee:
         self.frame_append = self._frames.append
         if not len(batch):
             return
-        try:
-            self._q.put_nowait(batch)
-        except queue.Full:  # a publisher is behind: the live view loses this batch, nothing else does
+        dropped = False
+        for p in list(self._direct):
+            try:
+                dropped |= p.publish(batch) is False
+            except Exception as exc:  # a broken live stream must not touch the run: report, stop it
+                self._failed(p, exc)
+        if self._thread is not None:
+            try:
+                self._q.put_nowait(batch)
+            except queue.Full:
+                dropped = True
+        if dropped:  # a publisher is behind: the live view loses this batch, nothing else does
             self.dropped_batches += 1
             self.dropped_messages += len(batch)
+        else:
+            self.published_batches += 1
+
+    def _failed(self, p, exc: Exception) -> None:
+        self.errors.append(f"{type(p).__name__}: {type(exc).__name__}: {exc}")
+        log.warning("live publisher %s failed and stopped: %s", type(p).__name__, exc)
+        for group in (self.publishers, self._direct, self._threaded):
+            if p in group:
+                group.remove(p)
+
+    @property
+    def publisher_cpu_s(self) -> float:
+        """CPU time spent publishing: the thread's and the publisher processes' (after close)."""
+        return self.thread_cpu_s + sum(getattr(p, "child_cpu_s", 0.0) for p in self._direct)
 
     def _serve(self) -> None:
         while True:
@@ -176,14 +206,11 @@ class LiveTee:
             if batch is None:
                 self.thread_cpu_s = time.thread_time()  # what publishing cost, for the benchmark
                 return
-            for p in list(self.publishers):
+            for p in list(self._threaded):
                 try:
                     p.publish(batch)
                 except Exception as exc:  # a broken live stream must not touch the run: report, stop it
-                    self.errors.append(f"{type(p).__name__}: {type(exc).__name__}: {exc}")
-                    log.warning("live publisher %s failed and stopped: %s", type(p).__name__, exc)
-                    self.publishers.remove(p)
-            self.published_batches += 1
+                    self._failed(p, exc)
 
     def close(self) -> None:
         """Send what is left, stop the thread and the publishers, then close the recorder. Idempotent."""
@@ -192,11 +219,12 @@ class LiveTee:
         self.closed = True
         try:
             self._collect()
-            try:
-                self._q.put(None, timeout=5.0)
-            except queue.Full:
-                pass
-            self._thread.join(10.0)
+            if self._thread is not None:
+                try:
+                    self._q.put(None, timeout=5.0)
+                except queue.Full:
+                    pass
+                self._thread.join(10.0)
             for p in self.publishers:
                 try:
                     p.close()
