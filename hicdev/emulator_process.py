@@ -177,7 +177,8 @@ class EmulatorProcess:
         return self._value(path, self._ask(("get", path)))
 
     def freeze_physics(self) -> None:
-        """From now on every SYNC is answered without advancing the physics (the benchmark's bare responder)."""
+        """From now on every SYNC is answered by the nodes alone, without the participant and the coupled
+        physics (the benchmark's bare responder)."""
         self._ask(("freeze",))
 
     # -- life --------------------------------------------------------------
@@ -247,14 +248,19 @@ class _Server:
 
 
 def _freeze(sim) -> None:
-    """SYNC answered by every node (latch, publish) with no physics and no participant in between."""
+    """Every SYNC from now on: each node latches, runs its own timers and filters, and publishes, as
+    independent nodes (no participant model, no coupled rig physics, no hand force): the lightest
+    answer the drivers still accept (the JR3's sample counter must advance, so nodes still advance)."""
     nodes = sim.nodes
 
     def on_sync() -> None:
+        dt = sim._period()
         for node in nodes:
             node.sync_latch()
+        for node in nodes:
+            node.advance(dt)
         sim.cycles += 1
-        sim.t = sim.cycles * sim._period()
+        sim.t = sim.cycles * dt
         for node in nodes:
             node.sync_publish()
 
