@@ -101,10 +101,14 @@ class EmulatorProcess:
 
     ``participant`` (a Participant model, pickled to the child) replaces the
     rig file's; ``lockstep``: the child's timers run on simulated time (the
-    safety tests use this to run in this mode deterministically).
+    safety tests use this to run in this mode deterministically). ``own_bus``:
+    the child serves on the rig file's bus (one that crosses processes, such as
+    socketcan:vcan0) and the pair carries only control messages, answered on
+    another thread of the child than the frames (no wire order then).
     """
 
-    def __init__(self, config, *, lockstep: bool = False, participant=None, start_timeout: float = START_TIMEOUT):
+    def __init__(self, config, *, lockstep: bool = False, participant=None, own_bus: bool = False,
+                 start_timeout: float = START_TIMEOUT):
         can_ours, can_theirs = socket_pair()
         link_ours, link_theirs = socket.socketpair()
         fds = (can_theirs.fileno(), link_theirs.fileno())
@@ -121,7 +125,7 @@ class EmulatorProcess:
         self.closed = False
         try:
             try:
-                start = pickle.dumps(("start", config, participant, lockstep))
+                start = pickle.dumps(("start", config, participant, lockstep, own_bus))
             except (pickle.PicklingError, AttributeError, TypeError) as exc:
                 raise EmulatorProcessError(f"the participant {type(participant).__name__} cannot be sent to the "
                                            f"emulator process ({exc}); run its emulators here "
@@ -273,11 +277,14 @@ def _child(can_fd: int, link_fd: int) -> int:
     bus = PairBus(socket.socket(fileno=can_fd), "controller")
     link = socket.socket(fileno=link_fd)
     try:
-        op, config, participant, lockstep = bus.wait_control(None)
+        op, config, participant, lockstep, own_bus = bus.wait_control(None)
     except (PeerGone, ValueError):
         return 0
     try:
-        emu = EmulatedRig(config, bus=bus, lockstep=lockstep, participant=participant, start_thread=False)
+        if own_bus:
+            emu = EmulatedRig(config, lockstep=lockstep, participant=participant)
+        else:
+            emu = EmulatedRig(config, bus=bus, lockstep=lockstep, participant=participant, start_thread=False)
     except Exception as exc:
         bus.send_control(("error", f"{type(exc).__name__}: {exc}"))
         return 1
@@ -286,7 +293,10 @@ def _child(can_fd: int, link_fd: int) -> int:
                                              seed=config.emulator.seed, participant=type(p).__name__)
     bus.on_control = _Server(emu, bus)
     bus.send_control(("ready", {"pid": os.getpid(), "participant": type(p).__name__}))
-    emu.host.serve_forever()  # until "close", or end-of-file: the controller is gone
+    if own_bus:
+        _serve_control(emu, bus)
+    else:
+        emu.host.serve_forever()  # until "close", or end-of-file: the controller is gone
     error = emu.host.error
     if error is not None and not isinstance(error, PeerGone):
         try:
@@ -296,6 +306,19 @@ def _child(can_fd: int, link_fd: int) -> int:
     listener.close()
     emu.close()
     return 0
+
+
+def _serve_control(emu, bus: PairBus) -> None:
+    """The emulators serve their own bus on a thread; here, the control messages until close or EOF."""
+    server = bus.on_control
+    while not emu.host._stop.is_set() and emu.host.error is None:
+        try:
+            msg = bus.wait_control(0.2)
+        except TimeoutError:
+            continue
+        except PeerGone:
+            return
+        server(msg)
 
 
 if __name__ == "__main__":

@@ -101,19 +101,26 @@ class LinearAxesRig:
         self.port = None
         spec = parse_bus(config.rig.bus)
         in_child = self.emulate and (not lockstep if emulator_process is None else emulator_process)
-        if in_child:
+        if in_child and spec.in_process:
+            # python-can's virtual bus does not cross processes: the socket pair is the wire.
             from hicdev.emulator_process import EmulatorProcess
 
             self.emulator = EmulatorProcess(config, lockstep=lockstep, participant=participant)
-            bus = self.emulator.bus
+            self.port = CanPort(self.emulator.bus)
         else:
             hub = lockstep and self.emulate and spec.interface == "virtual"
-            bus = open_bus(spec, lockstep=hub)
-        self.port = CanPort(bus)
+            self.port = CanPort(open_bus(spec, lockstep=hub))
         try:
+            if in_child and not spec.in_process:
+                # A bus between processes already (socketcan:vcan0, remote:): the child serves on it,
+                # where candump sees it too; the socket pair carries only its control messages.
+                from hicdev.emulator_process import EmulatorProcess
+
+                self.emulator = EmulatorProcess(config, lockstep=lockstep, participant=participant,
+                                                own_bus=True)
             if self.emulate and not in_child:
                 self.emulator = EmulatedRig(config, lockstep=lockstep, participant=participant)
-            elif config.rig.participant_link:
+            elif not self.emulate and config.rig.participant_link:
                 # Before any device is enabled: no listening emulator, no session.
                 self.link = ParticipantLink.connect(config.rig.participant_link, seed=config.emulator.seed)
             self.axes = [

@@ -139,3 +139,29 @@ def test_instructions_reach_the_participant_in_the_child_over_the_participant_li
     assert gone(emu.pid, 5 * SLACK)
     with pytest.raises(EmulatorProcessError, match="is gone"):
         emu.sim.cycles
+
+
+def test_on_a_bus_between_processes_the_child_serves_on_that_bus(tmp_path):
+    """An emulated rig on python-can-remote (or vcan0): the child serves there, where other tools see it."""
+    from test_cross_process import free_port, start, stop, wait_for_port
+
+    port = free_port()
+    url = f"remote:ws://127.0.0.1:{port}/"
+    server = start([sys.executable, "-m", "can_remote", "--interface=virtual", "--channel=0", f"--port={port}",
+                    "--host=127.0.0.1"], tmp_path / "server.log")
+    try:
+        wait_for_port(port, server, 15 * SLACK)
+        watcher = can.Bus(interface="remote", channel=f"ws://127.0.0.1:{port}/")
+        try:
+            pids = []
+            sess = run_admittance(load_rig(RIG).with_bus(url), 0.3, lockstep=False, seed=1,
+                                  on_session=lambda s: pids.append(s.rig.emulator.pid))
+            seen = set()
+            while (msg := watcher.recv(0.2)) is not None:
+                seen.add(msg.arbitration_id)
+        finally:
+            watcher.shutdown()
+        assert sess.loop.stats.cycles == 300 and pids and gone(pids[0], 5 * SLACK)
+        assert {0x080, 0x185, 0x186, 0x601, 0x681} <= seen  # the controller's SYNC and the emulators' answers
+    finally:
+        stop(server, signal.SIGTERM)

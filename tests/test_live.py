@@ -9,6 +9,7 @@ subscription id u32, log time u64 ns, payload).
 from __future__ import annotations
 
 import json
+import os
 import struct
 import threading
 import time
@@ -316,3 +317,36 @@ def test_a_live_port_in_use_is_one_line_and_leaves_no_recording(tmp_path):
         sess.close()
     assert res.exit_code == 1 and "cannot start the Foxglove WebSocket server on 127.0.0.1:" in res.output
     assert "Traceback" not in res.output and not out.exists()
+
+
+def test_the_live_views_process_serves_outside_the_controller_and_exits_when_the_controller_is_killed():
+    import signal
+    import subprocess
+    import sys
+
+    from test_emulator_process import gone
+
+    sess = Session(load_rig(RIG), lockstep=True, out=None, live=LiveOptions("127.0.0.1", 0))
+    try:
+        pub = sess.live.publishers[0]
+        assert pub.direct and pub._proc.pid != os.getpid()  # the Foxglove server is not in this process
+        assert sess.live._thread is None  # and no publishing thread here either
+    finally:
+        sess.close()
+    assert gone(pub._proc.pid, 5)
+    code = ("import time\n"
+            "from hicdev.live.process import FoxgloveProcess\n"
+            "from hicdev.live import LiveOptions\n"
+            "p = FoxgloveProcess(LiveOptions('127.0.0.1', 0))\n"
+            "print(p._proc.pid, flush=True)\n"
+            "time.sleep(60)\n")
+    ctl = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(ctl.stdout.readline())
+        ctl.send_signal(signal.SIGKILL)
+        ctl.wait(10)
+        assert gone(child, 10), f"live view process {child} outlived its killed controller"
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait()

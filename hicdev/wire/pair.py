@@ -52,8 +52,10 @@ class PeerGone(can.CanOperationError):
 def socket_pair() -> tuple[socket.socket, socket.socket]:
     a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     for s in (a, b):  # room for bursts (bring-up, a stalled reader) without blocking the sender
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        try:  # beyond net.core.wmem_max where allowed (root): about 1 KiB of buffer per packet
+            s.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_SNDBUFFORCE", 32), 4 << 20)
+        except OSError:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
     return a, b
 
 
@@ -91,17 +93,26 @@ class PairBus(can.BusABC):
         return self._view[:n]
 
     def _write(self, pkt: bytes) -> None:
+        """Send one packet; if the peer is behind (the socket full), wait up to SEND_TIMEOUT for room.
+
+        As a CAN adapter's transmit queue does: a jammed bus shows as a blocked
+        sender, then as an error, never as lost frames.
+        """
         sock = self._sock
-        try:
-            sock.send(pkt)
-            return
-        except BlockingIOError:  # the socket is in non-blocking mode after recv(0) and is full
-            if not select.select((), (sock,), (), SEND_TIMEOUT)[1]:
-                raise can.CanOperationError(f"{self._peer}: the other process took no frame "
-                                            f"for {SEND_TIMEOUT:g} s") from None
-            self._write(pkt)
-        except OSError as exc:
-            raise PeerGone(f"{self._peer}: the other process is gone ({exc})") from None
+        deadline = None
+        while True:
+            try:
+                sock.send(pkt, socket.MSG_DONTWAIT)  # whatever timeout the last recv left on the socket
+                return
+            except BlockingIOError:
+                pass
+            except OSError as exc:
+                raise PeerGone(f"{self._peer}: the other process is gone ({exc})") from None
+            now = time.monotonic()
+            deadline = deadline or now + SEND_TIMEOUT
+            if now >= deadline or not select.select((), (sock,), (), deadline - now)[1]:
+                raise can.CanOperationError(f"{self._peer}: the other process took no frame for "
+                                            f"{SEND_TIMEOUT:g} s (the bus is jammed)")
 
     @staticmethod
     def _decode(pkt) -> can.Message:
