@@ -130,10 +130,7 @@ class EmulatorProcess:
                 raise EmulatorProcessError(f"the participant {type(participant).__name__} cannot be sent to the "
                                            f"emulator process ({exc}); run its emulators here "
                                            "(emulator_process=False)") from None
-            reply = self._request(pickle.loads(start), start_timeout)
-            if reply[0] != "ready":
-                raise EmulatorProcessError(f"the emulator process could not start: {reply[1]}")
-            self.info: dict = reply[1]
+            self.info: dict = self._request(pickle.loads(start), start_timeout)[1]
             self.participant = ParticipantLink("emulator process", link_ours)
             self.participant.hello(config.emulator.seed)
         except BaseException:
@@ -150,13 +147,17 @@ class EmulatorProcess:
 
     def _request(self, msg, timeout: float = REQUEST_TIMEOUT):
         try:
-            return self.bus.request(msg, timeout)
+            reply = self.bus.request(msg, timeout)
         except PeerGone:
             raise EmulatorProcessError(f"the emulator process (pid {self.pid}) is gone"
                                        f"{self._exit_text()}") from None
         except TimeoutError:
             raise EmulatorProcessError(f"the emulator process (pid {self.pid}) did not answer within "
                                        f"{timeout:g} s") from None
+        if reply[0] == "error":  # its start, or its bus, failed
+            self.error = reply[1]
+            raise EmulatorProcessError(f"the emulator process (pid {self.pid}) failed: {reply[1]}")
+        return reply
 
     def _exit_text(self) -> str:
         try:
@@ -322,4 +323,10 @@ def _serve_control(emu, bus: PairBus) -> None:
 
 
 if __name__ == "__main__":
+    # The emulated devices answer first, as hardware does: above ordinary processes where allowed
+    # (root), so a busy machine starves the emulator no sooner than the controller.
+    try:
+        os.nice(-5)
+    except OSError:
+        pass
     sys.exit(_child(int(sys.argv[1]), int(sys.argv[2])))

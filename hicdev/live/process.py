@@ -75,6 +75,9 @@ class FoxgloveProcess:
                                       start_new_session=True)  # Ctrl-C is the controller's, which closes us
         theirs.close()
         self._sock = ours
+        # Batches go through a second socket object without a timeout (see hicdev/wire/pair.py: with
+        # one, CPython polls before sending, and the poll says "full" at 10 unread packets).
+        self._tx = ours.dup()
         self._read = _Reader(ours, 1 << 16)
         self.child_cpu_s = 0.0
         self.closed = False
@@ -115,7 +118,7 @@ class FoxgloveProcess:
         """Hand the batch over without waiting; False (dropped) if the child is behind."""
         pkt = pickle.dumps((batch.channels, batch.events, batch.frames), protocol=pickle.HIGHEST_PROTOCOL)
         try:
-            self._sock.send(pkt, socket.MSG_DONTWAIT)
+            self._tx.send(pkt, socket.MSG_DONTWAIT)
         except BlockingIOError:
             return False
         except OSError as exc:
@@ -139,6 +142,7 @@ class FoxgloveProcess:
 
     def _stop(self) -> None:
         self._sock.close()
+        getattr(self, "_tx", self._sock).close()
         try:
             self._proc.wait(CLOSE_TIMEOUT)
         except subprocess.TimeoutExpired:

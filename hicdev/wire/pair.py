@@ -68,7 +68,12 @@ class PairBus(can.BusABC):
 
     def __init__(self, sock: socket.socket, channel: str = "pair",
                  on_control: Callable[[Any], None] | None = None, **kwargs):
+        sock.settimeout(None)
         self._sock = sock
+        # Sends go through a second socket object on the same file, left without a timeout: with one,
+        # CPython polls for room before each send, and a Unix datagram socket polls "full" once the
+        # peer has 10 packets unread (net.unix.max_dgram_qlen), long before its buffer is.
+        self._tx = sock.dup()
         self.on_control = on_control
         self.channel_info = f"socket pair ({channel})"
         self._pending: collections.deque[can.Message] = collections.deque()  # frames read while awaiting a reply
@@ -98,11 +103,11 @@ class PairBus(can.BusABC):
         As a CAN adapter's transmit queue does: a jammed bus shows as a blocked
         sender, then as an error, never as lost frames.
         """
-        sock = self._sock
+        sock = self._tx
         deadline = None
         while True:
             try:
-                sock.send(pkt, socket.MSG_DONTWAIT)  # whatever timeout the last recv left on the socket
+                sock.send(pkt, socket.MSG_DONTWAIT)
                 return
             except BlockingIOError:
                 pass
@@ -181,7 +186,8 @@ class PairBus(can.BusABC):
         if self._is_shutdown:
             return
         super().shutdown()
-        try:
-            self._sock.close()
-        except OSError:
-            pass
+        for s in (self._tx, self._sock):
+            try:
+                s.close()
+            except OSError:
+                pass
