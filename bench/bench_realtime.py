@@ -117,6 +117,12 @@ def _bare_cycles(bus, seconds: float, cfg, fifo: int, answers: set, rpdos: dict)
             "wall": wall, "cpu": cpu, "span": clock.t_last - clock.t_first, "cycles": clock.n, "stop": None}
 
 
+def proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a running process so far (/proc/PID/stat)."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def hicdev_loop(seconds: float, cfg, fifo: int = 0, live: bool = False, frozen: bool = False,
                 thread: bool = False) -> dict:
     out = os.path.join(tempfile.mkdtemp(), "rt.mcap")
@@ -127,23 +133,32 @@ def hicdev_loop(seconds: float, cfg, fifo: int = 0, live: bool = False, frozen: 
         client.append(subprocess.Popen([sys.executable, os.path.join(os.path.dirname(__file__), "foxglove_client.py"),
                                         url], stdout=subprocess.PIPE, text=True))
 
-    def freeze(sess):  # after bring-up (the JR3 tare needs its filter running)
-        sess.rig.emulator.freeze_physics()
+    children = {}
+
+    def after_bring_up(sess):
+        if frozen:  # after bring-up (the JR3 tare needs its filter running)
+            sess.rig.emulator.freeze_physics()
+        # The recorder's (and live view's) CPU from here on: not their interpreters' start-up.
+        procs = [getattr(sess._file_recorder, "_proc", None)] + [getattr(p, "_proc", None)
+                                                                for p in (sess.live.publishers if sess.live else [])]
+        children.update({p.pid: proc_cpu_s(p.pid) for p in procs if p is not None})
         return None
 
     sess = run_admittance(cfg, seconds, lockstep=False, seed=1, out=out, fifo_priority=fifo,
                           live=LiveOptions("127.0.0.1", 0) if live else None, on_session=watch if live else None,
-                          status=freeze if frozen else None, emulator_process=not thread)
+                          status=after_bring_up, emulator_process=not thread)
     s, clock = sess.loop.stats, sess.clock
     res = {"errors": clock.errors[: clock.n].copy(), "overruns": clock.overruns, "late": s.late_answers,
-           "wall": s.wall_s, "cpu": s.cpu_s + sess.recorder.child_cpu_s, "span": clock.t_last - clock.t_first,
+           "wall": s.wall_s, "cpu": s.cpu_s + sess.recorder.child_cpu_s - sum(children.values()),
+           "span": clock.t_last - clock.t_first,
            "cycles": clock.n, "stop": sess.safety.stop}
     if live:
         client[0].terminate()
         res["received"] = int(client[0].communicate(timeout=10)[0].strip() or 0)
         res["dropped"] = sess.live.dropped_messages
-        res["live_cpu"] = sess.live.publisher_cpu_s
-        res["cpu"] += res["live_cpu"]
+        live_pid = sess.live.publishers[0]._proc.pid
+        res["live_cpu"] = sess.live.publisher_cpu_s - children.get(live_pid, 0.0)  # its start-up is subtracted
+        res["cpu"] += sess.live.publisher_cpu_s
     return res
 
 

@@ -323,10 +323,15 @@ def _serve_control(emu, bus: PairBus) -> None:
 
 
 if __name__ == "__main__":
-    # The emulated devices answer first, as hardware does: above ordinary processes where allowed
-    # (root), so a busy machine starves the emulator no sooner than the controller.
+    # The emulated devices answer first, as hardware does: where allowed (root), SCHED_FIFO at the
+    # lowest priority (above every ordinary process, below a controller run with --fifo; the kernel's
+    # RT throttling keeps 5 % of each core for the rest), else a better nice value, else as is. A
+    # starved emulator answers a burst of SYNCs at once, and a driver then sees a false speed.
     try:
-        os.nice(-5)
-    except OSError:
-        pass
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (AttributeError, OSError):
+        try:
+            os.nice(-5)
+        except OSError:
+            pass
     sys.exit(_child(int(sys.argv[1]), int(sys.argv[2])))
