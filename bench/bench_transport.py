@@ -68,6 +68,7 @@ def run(name: str, make, cycles: int, rate: float) -> None:
     except Exception as exc:
         print(f"{name:14s} not available here: {type(exc).__name__}: {exc}")
         return
+    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     pid = os.fork()
     if pid == 0:
         ctl_close = getattr(ctl, "_sock", None)
@@ -81,7 +82,7 @@ def run(name: str, make, cycles: int, rate: float) -> None:
     os.waitpid(pid, 0)
     rc = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu_ctl = (r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime) / cycles
-    cpu_dev = (rc.ru_utime + rc.ru_stime) / cycles
+    cpu_dev = (rc.ru_utime + rc.ru_stime - c0.ru_utime - c0.ru_stime) / cycles
     ctl.shutdown()
     print(f"{name:14s} round trip p50 {np.percentile(rtt, 50) * 1e6:6.1f} us  p99 {np.percentile(rtt, 99) * 1e6:7.1f} us  "
           f"CPU per cycle: controller {cpu_ctl * 1e6:5.1f} us, answering process {cpu_dev * 1e6:5.1f} us", flush=True)
