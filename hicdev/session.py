@@ -81,7 +81,7 @@ class Session:
                  out: str | Path | None = None, participant=None, command: str = "",
                  fifo_priority: int = 0, extra_metadata: dict | None = None, recorder=None,
                  background_recorder: bool = True, live=None, lsl: bool = False, rig_factory=None,
-                 safety_factory=None):
+                 safety_factory=None, emulator_process: bool | None = None):
         if lockstep and not (config.rig.emulated or config.rig.emulator_peer):
             # Lockstep sends SYNC as fast as answers come: never at real drives.
             raise ConfigError(f"{config.source or '<rig>'}: rig.emulated: lockstep runs need an emulated rig "
@@ -131,8 +131,15 @@ class Session:
             self.recorder = self.live = LiveTee(self.recorder, publishers)
             frame_taps.append(self.live.frame)
         try:
-            # Another rig kind brings its own rig and supervisor (hicdev/coupling_session.py: the wrist dyad).
-            self.rig = (rig_factory or LinearAxesRig)(config, lockstep=lockstep, participant=participant)
+            # An emulated rig's emulators: in a child process in real time, so that their
+            # physics never hold this process's GIL; here in lockstep (docs/real-time.md).
+            # Another rig kind brings its own rig and supervisor (hicdev/coupling_session.py:
+            # the wrist dyad, whose emulators stay in this process).
+            if rig_factory is not None:
+                self.rig = rig_factory(config, lockstep=lockstep, participant=participant)
+            else:
+                self.rig = LinearAxesRig(config, lockstep=lockstep, participant=participant,
+                                         emulator_process=emulator_process)
         except BaseException:
             if self.recorder is not None:  # no rig, no recording: leave no writer process behind
                 self._discard_recording()
@@ -163,10 +170,11 @@ class Session:
         publishers, what = [], ""
         try:
             if live is not None:
-                from hicdev.live.foxglove import FoxglovePublisher
+                from hicdev.live.process import FoxgloveProcess
 
+                # In its own process: publishing never holds the control loop's GIL (docs/real-time.md).
                 what = f"the Foxglove WebSocket server on {live.host}:{live.port}"
-                publishers.append(FoxglovePublisher(live, name=f"hicdev {self.config.rig.name}"))
+                publishers.append(FoxgloveProcess(live, name=f"hicdev {self.config.rig.name}"))
             if lsl:
                 from hicdev.live.lsl import LslPublisher
 
@@ -302,7 +310,8 @@ def estop_on_signals(safety: SafetySupervisor):
 
 def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True, seed: int | None = None,
                    out=None, participant=None, command: str = "", fifo_priority: int = 0,
-                   stop_after_safety: float = 0.1, on_session=None, status=None, live=None, lsl: bool = False):
+                   stop_after_safety: float = 0.1, on_session=None, status=None, live=None, lsl: bool = False,
+                   emulator_process: bool | None = None):
     """An admittance session: bring up, run ``duration`` s (or until a stop), close. Returns the session.
 
     ``on_session(session)`` is called before bring-up (the CLI hooks its E-stop key there);
@@ -311,7 +320,8 @@ def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True,
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ConfigError(f"--duration: must be a finite number of seconds > 0, got {duration!r}")
     sess = Session(config, lockstep=lockstep, seed=seed, out=out, participant=participant,
-                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority, live=live, lsl=lsl)
+                   command=command or " ".join(sys.argv), fifo_priority=fifo_priority, live=live, lsl=lsl,
+                   emulator_process=emulator_process)
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
     with estop_on_signals(sess.safety):
         try:
