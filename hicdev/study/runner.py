@@ -152,6 +152,11 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
             interrupted = _run_tasks(study, out, todo, records, progress, workers, scheduler)
         except KeyboardInterrupt:  # while the cluster starts or closes
             interrupted = True
+        if interrupted:
+            # A task whose worker wrote its done result just before Ctrl-C, before its future was
+            # collected here, is finished: the next run would skip it, so the results include it.
+            for task_id, rec in finished_before(study, out).items():
+                records.setdefault(task_id, rec)
         wall = progress.wall
     else:
         progress.show()
