@@ -16,12 +16,29 @@ import socket
 import uuid
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from hicdev.emulators.node import LockstepHost, ThreadedHost
 from hicdev.wire.bus import open_bus
 from hicdev.wire.port import CanPort
 
 VCAN = os.environ.get("HICDEV_VCAN", "vcan0")
+
+# Hypothesis profiles for the fuzz tests (tests/test_fuzz_*.py). "ci" (the default, what `make test`
+# runs) is derandomised: the same examples on every run and machine, so a failure reproduces with the
+# same command, and no example database. "fuzz" (`make fuzz`) draws new random examples, 50x as many;
+# a failure prints its seed (--hypothesis-seed) and the @reproduce_failure blob.
+# No deadline in either: a loaded machine must not fail a test by being slow.
+_FUZZ_COMMON = dict(deadline=None, print_blob=True, suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("ci", max_examples=60, derandomize=True, database=None, **_FUZZ_COMMON)
+settings.register_profile("fuzz", max_examples=3000, database=None, **_FUZZ_COMMON)
+settings.register_profile("dev", max_examples=20, **_FUZZ_COMMON)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def pytest_report_header(config):
+    return f"hypothesis profile: {settings.get_current_profile_name()} " \
+           f"({settings.default.max_examples} examples per fuzz test)"
 
 
 def vcan_available(name: str = VCAN) -> str | None:
