@@ -22,12 +22,19 @@ extended frame.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import IO, Any, Iterable, NamedTuple
 
 STD_MAX = 0x7FF
 EXT_MAX = 0x1FFFFFFF
 CAN_ERR_FLAG = 0x20000000
+_HEX = frozenset("0123456789abcdefABCDEF")
+
+
+def _is_hex(text: str) -> bool:
+    """Only hex digits (int(x, 16) also takes a sign, '0x', '_' and non-ASCII digits)."""
+    return bool(text) and all(c in _HEX for c in text)
 
 
 class CandumpFrame(NamedTuple):
@@ -116,15 +123,14 @@ class CandumpError(ValueError):
     pass
 
 
-class _Special(Exception):
-    """A remote or error frame."""
+class _Special(ValueError):
+    """A remote or error frame (a ValueError to parse_line's callers; read_candump may skip it)."""
 
 
 def _parse_id(text: str) -> tuple[int, bool]:
-    try:
-        value = int(text, 16)
-    except ValueError:
-        raise ValueError(f"CAN ID {text!r} is not hex") from None
+    if not _is_hex(text):
+        raise ValueError(f"CAN ID {text!r} is not hex")
+    value = int(text, 16)
     if len(text) == 8:
         if value & CAN_ERR_FLAG:
             raise _Special(f"error frame 0x{value:08X}")
@@ -167,7 +173,7 @@ def _parse_human(tokens: list[str]) -> tuple[int, bytes, bool]:
         raise ValueError("expected '<id> [<len>] <bytes>'")
     arb_id, ext = _parse_id(tokens[0])
     size = tokens[1]
-    if not (size.startswith("[") and size.endswith("]") and size[1:-1].isdigit()):
+    if not (size.startswith("[") and size.endswith("]") and size[1:-1].isascii() and size[1:-1].isdigit()):
         raise ValueError(f"length {size!r} is not of the form [n]")
     n = int(size[1:-1])
     rest = tokens[2:]
@@ -175,10 +181,9 @@ def _parse_human(tokens: list[str]) -> tuple[int, bytes, bool]:
         raise _Special(f"remote frame {tokens[0]}")
     if len(rest) != n:
         raise ValueError(f"length says {n} bytes but {len(rest)} follow")
-    try:
-        data = bytes(int(b, 16) for b in rest)
-    except ValueError:
-        raise ValueError(f"data bytes {' '.join(rest)!r} are not hex") from None
+    if not all(_is_hex(b) for b in rest):
+        raise ValueError(f"data bytes {' '.join(rest)!r} are not hex")
+    data = bytes(int(b, 16) for b in rest)
     if any(len(b) != 2 for b in rest) or n > 64:
         raise ValueError(f"data bytes {' '.join(rest)!r} must be two hex digits each, at most 64")
     return arb_id, data, ext
@@ -196,6 +201,8 @@ def parse_line(line: str) -> CandumpFrame:
         t = float(text[1:close])
     except ValueError:
         raise ValueError(f"time stamp {text[1:close]!r} is not a number") from None
+    if not math.isfinite(t):
+        raise ValueError(f"time stamp {text[1:close]!r} is not a finite number")
     tokens = text[close + 1:].split()
     if len(tokens) < 2:
         raise ValueError("expected '<interface> <frame>' after the time stamp")
