@@ -452,9 +452,9 @@ def _numeric_rows(payloads: list[bytes], fields: list[str]) -> np.ndarray | None
 def decode_channel(topic: str, md: dict[str, str], times: list[int], payloads: list[bytes],
                    problems: list[str]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """A channel's payloads as columns: the numeric fast path when it applies, else JSON."""
-    if schemas.META_FIELDS in md:
-        fields = json.loads(md[schemas.META_FIELDS])
-        units = json.loads(md.get(schemas.META_UNITS, "{}"))
+    layout = _layout(topic, md, problems)
+    if layout is not None:
+        fields, units = layout
         rows = _numeric_rows(payloads, fields)
         if rows is not None:
             t = np.array(times, dtype=np.int64)
@@ -468,17 +468,37 @@ def decode_channel(topic: str, md: dict[str, str], times: list[int], payloads: l
                 order = np.argsort(t, kind="stable")
                 cols = {k: v[order] for k, v in cols.items()}
             return cols, {f: units.get(f, "") for f in fields}
-    return _decode_channel(topic, md, times, _loads_all(payloads, topic, problems))
+    return _decode_channel(layout, times, _loads_all(payloads, topic, problems))
 
 
-def _decode_channel(topic: str, md: dict[str, str], times: list[int], decoded: list[Any]
+def _layout(topic: str, md: dict[str, str], problems: list[str]) -> tuple[list[str], dict] | None:
+    """The fields and units the writer put in the channel's metadata; None for a foreign channel.
+
+    A channel record outside a chunk has no CRC: metadata that does not parse
+    is reported and the channel is read as a foreign one (fields from the
+    payloads, no units) instead of failing the whole read.
+    """
+    if schemas.META_FIELDS not in md:
+        return None
+    try:
+        fields = json.loads(md[schemas.META_FIELDS])
+        units = json.loads(md.get(schemas.META_UNITS, "{}"))
+    except ValueError:
+        fields = units = None
+    if not isinstance(fields, list) or not all(isinstance(f, str) for f in fields):
+        problems.append(f"{topic}: channel metadata damaged (fields or units not readable); "
+                        "decoded from the messages, without units")
+        return None
+    return fields, units if isinstance(units, dict) else {}
+
+
+def _decode_channel(layout: tuple[list[str], dict] | None, times: list[int], decoded: list[Any]
                     ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     keep = [i for i, d in enumerate(decoded) if isinstance(d, dict)]
     rows = [decoded[i] for i in keep]
     t = np.array([times[i] for i in keep], dtype=np.int64)
-    if schemas.META_FIELDS in md:
-        fields = json.loads(md[schemas.META_FIELDS])
-        units = json.loads(md.get(schemas.META_UNITS, "{}"))
+    if layout is not None:
+        fields, units = layout
     else:  # a foreign JSON channel: fields in first-seen order, no units
         fields = list(dict.fromkeys(k for r in rows for k in r))
         units = {}
