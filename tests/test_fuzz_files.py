@@ -14,6 +14,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from hicdev.config import ConfigError, parse_rig
@@ -99,3 +100,19 @@ def test_study_files_with_wrong_values(path, edits):
 @given(path=st.sampled_from(STUDIES), edits=text_edits)
 def test_study_files_with_wrong_text(path, edits):
     _parses_or_says_why(parse_study, edit_text(path.read_text(), edits), str(path))
+
+
+# Found by fuzzing: a study whose rig or protocol path was wrong (rig = "0", rig = "", a protocol path
+# with a stray character) failed with the rig's or protocol's own message only, naming neither the
+# study file nor its field.
+@pytest.mark.parametrize("old, new, field", [('rig = "../rigs/linear-axes-arm.toml"', 'rig = "0"', "study.rig"),
+                                             ('rig = "../rigs/linear-axes-arm.toml"', 'rig = ""', "study.rig"),
+                                             ('"../protocols/static_posture.toml"', '"0../protocols/static_posture.toml"',
+                                              "protocols.static")])
+def test_found_by_fuzzing_a_wrong_path_in_a_study_names_the_study_and_the_field(old, new, field):
+    path = ROOT / "studies" / "chapter4_table42.toml"
+    text = path.read_text()
+    assert old in text
+    with pytest.raises(ConfigError) as exc:
+        parse_study(text.replace(old, new, 1), str(path))
+    assert str(exc.value).startswith(f"{path}: {field}: "), str(exc.value)

@@ -273,11 +273,19 @@ def _resolve(base: Path, name: str) -> Path:
 def parse_study(text: str, source: str = "<study>") -> Study:
     sf = parse_study_file(text, source)
     base = Path(source).resolve().parent
-    rig = load_rig(_resolve(base, sf.study.rig))
+    try:  # name the study and the field: the rig's own message alone does not say which file asked for it
+        rig = load_rig(_resolve(base, sf.study.rig))
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: study.rig: {exc}") from None
     if not (rig.rig.emulated or rig.rig.emulator_peer):
         raise ConfigError(f"{source}: study.rig: {rig.source} names real hardware; a study runs emulated "
                           "sessions in lockstep (emulated = true)")
-    protocols = {name: load_protocol(_resolve(base, path)) for name, path in sf.protocols.items()}
+    protocols = {}
+    for name, path in sf.protocols.items():
+        try:
+            protocols[name] = load_protocol(_resolve(base, path))
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: protocols.{name}: {exc}") from None
     try:
         ANALYSES[sf.study.analysis].check(protocols)
     except ValueError as exc:
