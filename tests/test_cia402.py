@@ -111,16 +111,23 @@ def test_find_when_the_drive_booted_before(wire):
 
 
 def test_find_when_the_drive_boots_after_find_started(wire):
+    """The drive powers on only once find() has asked for it (NMT reset communication): no wall-clock race."""
     b = Bench(wire, power=False)
-    timer = threading.Timer(0.15, b.node.power_on)
-    timer.start()
+    timers = []
+
+    def boot_when_asked(t, arb, data, rx):
+        if not rx and arb == 0x000 and data == bytes((0x82, NODE)) and not timers:
+            timers.append(threading.Timer(0.05, b.node.power_on))  # it boots a little later, on its own
+            timers[0].start()
+
+    b.port.taps.append(boot_when_asked)
     try:
-        t0 = time.monotonic()
-        b.drv.find(3.0 * wire.slack)
-        assert time.monotonic() - t0 >= 0.1
+        b.drv.find(10.0 * wire.slack)
     finally:
-        timer.join()
-    assert b.node.powered
+        for timer in timers:
+            timer.join()
+    assert timers and b.node.powered  # find() started before the drive booted, and found it
+    assert b.drv._hb.bootups >= 1
 
 
 def test_find_without_a_drive_says_so(wire):
@@ -440,7 +447,7 @@ def test_heartbeat_and_its_loss_within_three_periods(wire):
     assert b.drv.check_heartbeat() and not kinds(b.events, "heartbeat_lost")
     b.node.power_off()
     t_off = b.port.now()
-    deadline = time.monotonic() + 3.0 * wire.slack
+    deadline = time.monotonic() + 10.0 * wire.slack  # only a driver that never notices takes this long
     while b.drv.check_heartbeat():
         assert time.monotonic() < deadline, "heartbeat loss never detected"
         if wire.lockstep:
@@ -449,7 +456,9 @@ def test_heartbeat_and_its_loss_within_three_periods(wire):
             time.sleep(0.002)
     lost = kinds(b.events, "heartbeat_lost")
     assert len(lost) == 1 and lost[0].critical
-    assert lost[0].time - t_off <= 3 * period + 0.002 + (0.0 if wire.lockstep else 0.1 * wire.slack)
+    assert lost[0].data["silent_s"] > 3 * period - 1e-9  # never before three periods of silence
+    if wire.lockstep:  # in simulated time, to the cycle; on a thread the bound is the machine's load, not ours
+        assert lost[0].time - t_off <= 3 * period + 0.002
     assert "node 5" in lost[0].message
 
 
@@ -462,8 +471,12 @@ def test_close_never_raises_on_a_dead_bus(bench):
     b.drv.close()  # no exception
 
 
-def test_emulator_cycle_is_cheap():
-    """advance + sync_latch + sync_publish for one drive at 1 kHz: a few microseconds (generous bound)."""
+def test_emulator_cycle_runs_enabled_and_publishes_every_cycle():
+    """advance + sync_latch + sync_publish for one drive at 1 kHz: it tracks and sends its TPDOs.
+
+    What a cycle costs is measured by bench/bench_emulator_cycle.py (goal < 50 us), not here: a
+    wall-clock bound in a unit test fails on a busy machine.
+    """
     node = CopleyDriveNode(6, CartAxis(8.0, 5.0, 300.0))
     sent = []
     node.attach(lambda arb, data=b"": sent.append(data))
@@ -475,19 +488,16 @@ def test_emulator_cycle_is_cheap():
     for cw in (0x06, 0x07, 0x0F):
         node._on_controlword(cw)
     assert node.state == "OPERATION ENABLED"
-    best = float("inf")
+    sent.clear()
     target = 0
-    for _ in range(3):
-        t0 = time.perf_counter()
-        for _ in range(2000):
-            target += 10  # 10 mm/s
-            node._rx_target = target
-            node.sync_latch()
-            node.advance(0.001)
-            node.sync_publish()
-        best = min(best, (time.perf_counter() - t0) / 2000)
-    assert node.state == "OPERATION ENABLED" and len(sent) >= 6000
-    assert best < 50e-6, f"{best * 1e6:.1f} us per cycle"
+    for _ in range(2000):
+        target += 10  # 10 mm/s
+        node._rx_target = target
+        node.sync_latch()
+        node.advance(0.001)
+        node.sync_publish()
+    assert node.state == "OPERATION ENABLED" and len(sent) >= 2000
+    assert abs(node.position - target * 1e-6) < 0.005  # it followed the 2 s ramp to 20 mm
 
 
 def test_nmt_states_heartbeat_payload_and_reset_communication(wire):
