@@ -14,6 +14,33 @@ brainflow = pytest.importorskip("brainflow", reason="brainflow is in the [test] 
 from brainflow.board_shim import BoardIds, BoardShim, BrainFlowInputParams  # noqa: E402
 
 
+def arrival_rate(stamps: np.ndarray) -> float:
+    """Samples per second from arrival times, robust to a loaded machine.
+
+    Load only ever delays an arrival, never advances it, so the sample that
+    arrived with the least delay in the first and in the last quarter of the
+    stream (least ``stamp - k / 250``) lie on the board's own clock, up to the
+    smallest latency each quarter saw (ms against the 1.5 s between them). A
+    least-squares fit is pulled by a burst that arrives late at either end.
+    """
+    n = stamps.size
+    k = np.arange(n)
+    lag = stamps - k / 250.0
+    q = n // 4
+    i = int(np.argmin(lag[:q]))
+    j = n - q + int(np.argmin(lag[n - q:]))
+    return (j - i) / (stamps[j] - stamps[i])
+
+
+def test_arrival_rate_ignores_late_bursts_and_sees_a_wrong_rate():
+    k = np.arange(1000)
+    stamps = 100.0 + k / 250.0 + 0.001
+    stamps[200:260] += np.linspace(0.3, 0.0, 60)   # a stall, then a burst caught up
+    stamps[-50:] += 0.2                            # the last samples late
+    assert arrival_rate(stamps) == pytest.approx(250.0, rel=1e-6)
+    assert arrival_rate(100.0 + k / 240.0) == pytest.approx(240.0, rel=1e-6)
+
+
 def test_brainflow_reads_the_emulator_at_250_hz_in_sequence_with_the_generated_microvolts():
     activation = ActivationFunction(lambda t: (0.3 + 0.2 * np.sin(2 * t), 0.1 + 0.0 * t))
     with CytonEmulator(activation, seed=3, record=True) as emu:
@@ -37,8 +64,7 @@ def test_brainflow_reads_the_emulator_at_250_hz_in_sequence_with_the_generated_m
     eeg = data[BoardShim.get_eeg_channels(bid)].T
     n = package.size
     assert n >= 500
-    rate = 1.0 / np.polyfit(np.arange(n), stamps, 1)[0]      # BrainFlow's own arrival time stamps
-    assert rate == pytest.approx(250.0, rel=0.05)
+    assert arrival_rate(stamps) == pytest.approx(250.0, rel=0.02)  # BrainFlow's own arrival time stamps
     assert package.tolist() == (np.arange(n) % 256).tolist()  # package numbers in sequence, none lost
     assert np.array_equal(package, history["counter"][:n])
     scale = 4.5 / (2**23 - 1) / 24 * 1e6

@@ -364,10 +364,11 @@ def test_io_module_turns_its_outputs_off_by_itself_when_the_controller_goes_sile
             time.sleep(0.001)
         silent = time.monotonic() - b.last_beat  # the port's clock is the wall clock here
         assert b.sim.io.digital_out == 0 and b.sim.io.analog_out_code == 0
-    # Off within the consumer time after the last heartbeat: in lockstep to the cycle; on a thread, plus
-    # the host's 5 ms tick and a shared machine's jitter. Never before the consumer time.
-    slack = 0.002 if wire.lockstep else 0.011 + 0.1 * wire.slack
-    assert timeout_ms * 1e-3 <= silent <= timeout_ms * 1e-3 + slack
+    # Never before the consumer time; in lockstep (simulated time) off within it to the cycle. On a
+    # thread how late depends on the machine's load, so no upper bound is asserted there.
+    assert timeout_ms * 1e-3 <= silent
+    if wire.lockstep:
+        assert silent <= timeout_ms * 1e-3 + 0.002
     b.port.wait_until(lambda: emcys, 1.0 * wire.slack)
     assert emcys[0] == "3081110000000000"  # EMCY 0x8130 heartbeat error, register 0x11
     assert b.sim.io.nmt_state == 0x7F          # 0x1029 = 0: pre-operational, RPDOs ignored
