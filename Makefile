@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-vcan bench clean
+.PHONY: demo test test-vcan fuzz bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -rfE
+
+# the fuzz tests with the long hypothesis profile (tests/conftest.py): new random examples, 50x as many
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz $(PY) -m pytest -q -rfE tests/test_fuzz_*.py
 
 test-vcan: $(STAMP)
 	bash tools/vcan/test-vcan.sh

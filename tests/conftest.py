@@ -26,12 +26,14 @@ VCAN = os.environ.get("HICDEV_VCAN", "vcan0")
 
 # Hypothesis profiles for the fuzz tests (tests/test_fuzz_*.py). "ci" (the default, what `make test`
 # runs) is derandomised: the same examples on every run and machine, so a failure reproduces with the
-# same command, and no example database. "fuzz" (`make fuzz`) draws new random examples, 50x as many;
+# same command, and no example database; 200 examples per test keep all fuzz tests together near 60 s
+# of `make test` on the 2-core development machine. "fuzz" (`make fuzz`) draws new random examples,
+# 25x as many (about an hour);
 # a failure prints its seed (--hypothesis-seed) and the @reproduce_failure blob.
 # No deadline in either: a loaded machine must not fail a test by being slow.
 _FUZZ_COMMON = dict(deadline=None, print_blob=True, suppress_health_check=[HealthCheck.too_slow])
-settings.register_profile("ci", max_examples=60, derandomize=True, database=None, **_FUZZ_COMMON)
-settings.register_profile("fuzz", max_examples=3000, database=None, **_FUZZ_COMMON)
+settings.register_profile("ci", max_examples=200, derandomize=True, database=None, **_FUZZ_COMMON)
+settings.register_profile("fuzz", max_examples=5000, database=None, **_FUZZ_COMMON)
 settings.register_profile("dev", max_examples=20, **_FUZZ_COMMON)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
