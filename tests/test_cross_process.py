@@ -26,8 +26,10 @@ from hicdev.session import run_admittance
 REPO = Path(__file__).resolve().parents[1]
 HICDEV = [sys.executable, "-m", "hicdev.cli"]
 SLACK = float(os.environ.get("HICDEV_TIME_SLACK", "1"))
-START_TIMEOUT = 15.0 * SLACK   # a process to import and listen
-RUN_TIMEOUT = 30.0 * SLACK     # the client session (about 1-3 s here)
+# Timeouts only a hung process reaches, far above what a machine with every core busy takes
+# (a passing run waits only as long as it needs): not bounds on speed.
+START_TIMEOUT = 60.0 * SLACK   # a process to import and listen (about 1 s quiet, 10-20 s under load)
+RUN_TIMEOUT = 300.0 * SLACK    # the client session (about 1-3 s quiet, 30 s and more under load)
 DEVICE_IDS = (0x185, 0x186, 0x601, 0x681)  # TPDO1 of both drives, JR3 forces and moments
 
 

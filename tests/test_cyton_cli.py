@@ -25,11 +25,12 @@ def test_emulate_cyton_serves_a_pty_at_a_stable_link(tmp_path):
     try:
         first = proc.stdout.readline().split()
         assert first[1] == str(link) and os.path.realpath(link) == first[0]
-        board = CytonBoard(f"serial:{link}")
+        # Timeouts only a dead emulator reaches (a loaded machine can take seconds to answer): no bounds.
+        board = CytonBoard(f"serial:{link}", reply_timeout=30.0)
         try:
             assert board.open().startswith("OpenBCI V3")
             board.start()
-            block = board.read(min_samples=100, timeout=5.0)
+            block = board.read(min_samples=100, timeout=30.0)
         finally:
             board.close()
         assert len(block) >= 100 and block.index[0] == 0
@@ -37,7 +38,7 @@ def test_emulate_cyton_serves_a_pty_at_a_stable_link(tmp_path):
         assert np.allclose(block.uv[:, 7], 4.5e6 / 24, rtol=1e-6)       # channel 8 saturated
     finally:
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=10)
+        _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     assert "served" in err and not link.exists()
 

@@ -226,8 +226,15 @@ def test_lockstep_against_an_emulator_in_real_time_is_refused(tmp_path):
 
 # -- never silent -------------------------------------------------------------------------
 def test_real_time_admittance_prints_a_banner_and_a_live_status_line(tmp_path):
+    # Heartbeats slow enough that a machine with every core busy (stalls of 0.6 s seen) does not stop
+    # the session: this test is about what it prints, not about supervision (tests/test_safety.py).
+    text = RIG.read_text()
+    assert "heartbeat_ms = 100\n" in text
+    rig = tmp_path / "linear-axes.toml"
+    rig.write_text(text.replace("heartbeat_ms = 100\n", "heartbeat_ms = 1000\nmaster_heartbeat_ms = 1000\n"
+                                                        "master_timeout_ms = 10000\n", 1))
     out = tmp_path / "rt.mcap"
-    res = invoke("run", "admittance", "--rig", RIG, "--duration", "1.3", "--out", out)
+    res = invoke("run", "admittance", "--rig", rig, "--duration", "1.3", "--out", out)
     assert res.exit_code == 0, res.output
     first = res.stderr.splitlines()[0]
     for part in ("linear-axes", f"bus {load_rig(RIG).rig.bus}", "real time", f"recording to {out}",
