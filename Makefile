@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-vcan test-soak bench clean
+.PHONY: demo test test-vcan test-soak fuzz bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,10 @@ test: $(STAMP)
 # the 2-minute soak under load (issue 16; tests/test_faults_soak.py runs 15 s in make test)
 test-soak: $(STAMP)
 	HICDEV_SOAK_MINUTES=2 HICDEV_SOAK_STRICT=1 $(PY) -m pytest -q -rfE tests/test_faults_soak.py
+
+# the fuzz tests with the long hypothesis profile (tests/conftest.py): new random examples, 50x as many
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz $(PY) -m pytest -q -rfE tests/test_fuzz_*.py
 
 test-vcan: $(STAMP)
 	bash tools/vcan/test-vcan.sh
