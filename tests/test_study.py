@@ -336,13 +336,17 @@ def test_a_study_killed_half_way_finishes_only_the_missing_tasks(tmp_path):
     assert again.ran == 0 and again.skipped == 3 and again.records == run.records
 
 
-def test_ctrl_c_writes_the_results_of_the_finished_tasks(tmp_path):
+@pytest.mark.parametrize("started_with_sigint_ignored", [False, True])
+def test_ctrl_c_writes_the_results_of_the_finished_tasks(tmp_path, started_with_sigint_ignored):
+    # Ignored: as a shell starts a background job (`hicdev study ... &`); SIGINT must still stop it.
     path = write_study(tmp_path, HEAD.replace("[3, 4]", "[3, 4, 5]"))
     out = tmp_path / "out"
     st = load_study(path)
     dirs = [task_dir(out.resolve(), s) for s in st.tasks]
+    sigint = signal.SIG_IGN if started_with_sigint_ignored else signal.SIG_DFL
     proc = subprocess.Popen([str(VENV_BIN / "hicdev"), "study", str(path), "--workers", "1", "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, sigint))
     try:
         _wait_for(lambda: any((p / "result.json").exists() for p in dirs), 120 * SLACK, "the first task", [proc])
         proc.send_signal(signal.SIGINT)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -58,6 +59,10 @@ def study(study_file: str | None, workers: int | None, scheduler: str | None, ou
         out.mkdir(parents=True, exist_ok=True)
         (out / STUDY_JSON).write_text(json.dumps({"source": str(Path(study_file).resolve()),
                                                   "text": Path(study_file).read_text()}))
+        # A shell starts a background job with SIGINT ignored, and Python keeps it so; a study stops
+        # on SIGINT (the results so far written, the rest left for the next run) however it started.
+        if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         run = run_study(st, out, workers=workers, scheduler=scheduler, stream=sys.stderr)
     except ConfigError as exc:
         raise click.ClickException(str(exc)) from None
