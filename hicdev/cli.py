@@ -11,7 +11,7 @@ import threading
 import click
 
 from hicdev.config import ConfigError, load_rig
-from hicdev.console import EXIT_CODES_HELP, EXIT_FAILURE, EXIT_SAFETY_STOP
+from hicdev.console import EXIT_CODES_HELP, EXIT_FAILURE, EXIT_SAFETY_STOP, serve_until_stopped
 
 RIG_HELP = "rig file (TOML): a path, or a packaged rig's name (hicdev rigs)"
 
@@ -119,9 +119,6 @@ def emulate(rig_kind: str, rig_file: str | None, bus: str | None, lockstep: bool
     a one-process run. Ctrl-C (SIGINT, also for a job started with '&') and
     SIGTERM stop it the same way, with the same summary.
     """
-    import signal
-    import time
-
     if rig_kind == "cyton":  # an EMG board on a pseudo-terminal, on the wall clock (docs/emg.md)
         from hicdev.cli_cyton import serve
 
@@ -161,35 +158,22 @@ def emulate(rig_kind: str, rig_file: str | None, bus: str | None, lockstep: bool
     hears = f", instructions on {instructions}" if instructions else ""
     click.echo(f"emulating {cfg.rig.name} on {cfg.rig.bus}: drives {ids}, JR3 node {cfg.jr3.node_id}"
                f"{hears}, seed {cfg.emulator.seed}{' (lockstep)' if lockstep else ''}; Ctrl-C to stop", err=True)
-    stop: list[str] = []
-    # Installed explicitly: bash starts a background job ('&') with SIGINT ignored, and SIGTERM
-    # should end the emulator as Ctrl-C does, with its summary.
-    old = {sig: signal.signal(sig, lambda signum, frame: stop.append(signal.Signals(signum).name))
-           for sig in (signal.SIGINT, signal.SIGTERM)}
-    failure = None
-    t0 = time.monotonic()
-    try:
-        while not stop and (duration is None or time.monotonic() - t0 < duration):
-            time.sleep(0.05)
-            if emu.host.error is not None:
-                failure = f"the bus {cfg.rig.bus} failed while serving: {emu.host.error}"
-                break
-            if emu.listener is not None and emu.listener.error is not None:
-                failure = f"instruction listener on {instructions} failed: {emu.listener.error}"
-                break
-    finally:
-        heard = emu.listener.received if emu.listener is not None else None
-        try:
-            emu.close()
-        except Exception:  # a bus that went away cannot be shut down cleanly; said below
-            pass
-        for sig, h in old.items():
-            signal.signal(sig, h)
-        why = f"stopped by {stop[0]}" if stop else ("failed" if failure else "duration elapsed")
-        click.echo(f"{why}: served {emu.sim.cycles} SYNC cycles"
-                   + (f", {heard} instructions" if heard is not None else ""), err=True)
-        for t, ins, reason in emu.sim.refused_instructions:
-            click.echo(f"the participant could not follow {ins} at t = {t:.3f} s: {reason}", err=True)
+
+    def failure_of():
+        if emu.host.error is not None:
+            return f"the bus {cfg.rig.bus} failed while serving: {emu.host.error}"
+        if emu.listener is not None and emu.listener.error is not None:
+            return f"instruction listener on {instructions} failed: {emu.listener.error}"
+        return None
+
+    listener = emu.listener  # close() lets it go; its count stays
+    stopped_by, failure = serve_until_stopped(emu, duration, failure_of)
+    heard = listener.received if listener is not None else None
+    why = f"stopped by {stopped_by}" if stopped_by else ("failed" if failure else "duration elapsed")
+    click.echo(f"{why}: served {emu.sim.cycles} SYNC cycles"
+               + (f", {heard} instructions" if heard is not None else ""), err=True)
+    for t, ins, reason in emu.sim.refused_instructions:
+        click.echo(f"the participant could not follow {ins} at t = {t:.3f} s: {reason}", err=True)
     if failure:
         raise click.ClickException(failure)
 

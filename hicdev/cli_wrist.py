@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import signal
 import sys
 import time
 
 import click
 
 from hicdev.config import ConfigError, load_wrist_rig
-from hicdev.console import EXIT_SAFETY_STOP, banner
+from hicdev.console import EXIT_SAFETY_STOP, banner, serve_until_stopped
 
 DEFAULT_RIG = "wrist-dyad"
 
@@ -87,25 +86,10 @@ def serve(rig_file: str | None, bus: str | None, lockstep: bool, duration: float
     ids = ", ".join(f"{h}=io {cfg.handles[h].io_node_id}/encoder {cfg.handles[h].encoder_node_id}" for h in HANDLES)
     click.echo(f"emulating {cfg.rig.name} on {cfg.rig.bus}: {ids}, seed {cfg.emulator.seed}"
                f"{' (lockstep)' if lockstep else ''}; Ctrl-C to stop", err=True)
-    stop: list[str] = []
-    old = {sig: signal.signal(sig, lambda signum, frame: stop.append(signal.Signals(signum).name))
-           for sig in (signal.SIGINT, signal.SIGTERM)}
-    failure = None
-    t0 = time.monotonic()
-    try:
-        while not stop and (duration is None or time.monotonic() - t0 < duration):
-            time.sleep(0.05)
-            if emu.host.error is not None:
-                failure = f"the bus {cfg.rig.bus} failed while serving: {emu.host.error}"
-                break
-    finally:
-        try:
-            emu.close()
-        except Exception:  # a bus that went away cannot be shut down cleanly; said below
-            pass
-        for sig, h in old.items():
-            signal.signal(sig, h)
-        why = f"stopped by {stop[0]}" if stop else ("failed" if failure else "duration elapsed")
-        click.echo(f"{why}: served {emu.sim.cycles} SYNC cycles", err=True)
+    stopped_by, failure = serve_until_stopped(
+        emu, duration,
+        lambda: None if emu.host.error is None else f"the bus {cfg.rig.bus} failed while serving: {emu.host.error}")
+    why = f"stopped by {stopped_by}" if stopped_by else ("failed" if failure else "duration elapsed")
+    click.echo(f"{why}: served {emu.sim.cycles} SYNC cycles", err=True)
     if failure:
         raise click.ClickException(failure)

@@ -11,6 +11,7 @@ Exit codes are the same for every run command (``hicdev run``, ``hicdev emulate`
 
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from typing import TextIO
@@ -84,3 +85,31 @@ class StatusLine:
         if self.tty and self._width:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def serve_until_stopped(emulator, duration: float | None, failure_of) -> tuple[str | None, str | None]:
+    """``hicdev emulate``'s wait: until SIGINT or SIGTERM, ``duration`` s, or ``failure_of()`` gives a
+    reason; then ``emulator.close()``. Returns (the signal's name or None, the failure or None).
+
+    The handlers are installed explicitly (bash starts a background job with SIGINT ignored, and
+    SIGTERM should end the emulator as Ctrl-C does, with its summary) and kept through the close.
+    """
+    stop: list[str] = []
+    old = {sig: signal.signal(sig, lambda signum, frame: stop.append(signal.Signals(signum).name))
+           for sig in (signal.SIGINT, signal.SIGTERM)}
+    failure = None
+    t0 = time.monotonic()
+    try:
+        while not stop and (duration is None or time.monotonic() - t0 < duration):
+            time.sleep(0.05)
+            failure = failure_of()
+            if failure:
+                break
+    finally:
+        try:
+            emulator.close()
+        except Exception:  # a bus that went away cannot be shut down cleanly; the caller says why
+            pass
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    return (stop[0] if stop else None), failure

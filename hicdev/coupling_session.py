@@ -17,7 +17,7 @@ from hicdev.config import ConfigError, WristDyadConfig
 from hicdev.controllers.coupling_app import CouplingApp
 from hicdev.controllers.virtual_coupling import VirtualCoupling
 from hicdev.controllers.wrist_safety import WristSafety
-from hicdev.session import Session, estop_on_signals
+from hicdev.session import Session, run_session
 from hicdev.wrist_rig import HANDLES, WristDyadRig
 
 
@@ -83,24 +83,5 @@ def run_coupling(config: WristDyadConfig, duration: float, *, lockstep: bool = T
         raise ConfigError(f"--stiffness: must be a finite number of N m/rad >= 0, got {stiffness!r}")
     sess = coupling_session(config, lockstep=lockstep, seed=seed, out=out, command=command or " ".join(sys.argv),
                             participants=participants, fifo_priority=fifo_priority, recorder=recorder)
-    with estop_on_signals(sess.safety):
-        try:
-            if on_session is not None:
-                on_session(sess)
-            bring_up(sess)
-            app = coupling_app(sess, stiffness)
-            app.start()
-            loop = sess.make_loop(app, on_cycle=status(sess) if status is not None else None)
-            stop_at = []
-
-            def until():
-                if sess.safety.stopped:
-                    if not stop_at:
-                        stop_at.append(loop.t)
-                    return loop.t - stop_at[0] >= stop_after_safety
-                return False
-
-            loop.run(duration, until=until)
-        finally:
-            sess.close()
-    return sess
+    return run_session(sess, lambda s: coupling_app(s, stiffness), duration, bring_up=bring_up,
+                       stop_after_safety=stop_after_safety, on_session=on_session, status=status)

@@ -322,13 +322,21 @@ def run_admittance(config: RigConfig, duration: float, *, lockstep: bool = True,
     sess = Session(config, lockstep=lockstep, seed=seed, out=out, participant=participant,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority, live=live, lsl=lsl,
                    emulator_process=emulator_process)
+    return run_session(sess, Session.admittance_app, duration, stop_after_safety=stop_after_safety,
+                       on_session=on_session, status=status)
+
+
+def run_session(sess: Session, make_app, duration: float, *, bring_up=None, stop_after_safety: float = 0.1,
+                on_session=None, status=None) -> Session:
+    """Bring ``sess`` up (``bring_up(sess)``, default its own), start ``make_app(sess)`` and run it
+    ``duration`` s, or until ``stop_after_safety`` s after a safety stop; close. Returns the session."""
     # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
     with estop_on_signals(sess.safety):
         try:
             if on_session is not None:
                 on_session(sess)
-            sess.bring_up()
-            app = sess.admittance_app()
+            (bring_up or Session.bring_up)(sess)
+            app = make_app(sess)
             app.start()
             loop = sess.make_loop(app, on_cycle=status(sess) if status is not None else None)
             stop_at = []
