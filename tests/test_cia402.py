@@ -365,6 +365,34 @@ def test_following_error_emcy_reaches_event_sink(wire):
     assert b.sdo.read(0x1001) & 0x01
 
 
+@pytest.mark.parametrize("payload", [b"", b"\x00", b"\x00\x00", b"\x10\x23\x01"])
+def test_a_short_emcy_is_an_error_not_an_error_reset(wire, payload):
+    """An EMCY of fewer than 8 bytes (CiA 301 7.2.7.3) is malformed: it disables, and a 00 is not read as a reset."""
+    b = Bench(wire)
+    b.up()
+    other = wire.port(clock=b.sim.time if wire.lockstep else None)
+    other.send(0x080 + NODE, payload)
+    b.cycle()
+    b.port.poll(0.0)
+    emcy = kinds(b.events, "emcy")
+    assert len(emcy) == 1 and emcy[0].disable_now and emcy[0].data["malformed"]
+    assert emcy[0].data["length"] == len(payload)
+    assert f"{len(payload)} bytes" in emcy[0].message
+    assert b.drv._emcy.malformed == 1 and b.drv.last_emcy is None
+
+
+def test_wait_until_with_no_time_left_still_takes_what_is_queued(wire):
+    b = Bench(wire)
+    b.up()
+    other = wire.port(clock=b.sim.time if wire.lockstep else None)
+    seen = []
+    other.subscribe(0x180 + NODE, seen.append)
+    b.port.send(0x080, b"")
+    assert other.wait_until(lambda: bool(seen), 1.0 * wire.slack)  # so it is queued on b.port's bus too
+    assert not b.drv.pending
+    assert b.port.wait_until(lambda: b.drv.pending, 0.0)
+
+
 def test_overcurrent_fault(wire):
     b = Bench(wire, following_error_m=2.0)
     b.up()

@@ -206,3 +206,18 @@ def test_the_analysis_reads_its_channels_through_it(tmp_path):
     ref = read_channels_walk(path, (*recordings.TOPICS, "/events"))
     assert_same(got, ref)
     assert [e["kind"] for e in got.events] == ["phase.wait"]
+
+
+def test_a_channel_of_json_booleans_reads_as_the_walk_reads_it(tmp_path):
+    """true/false are not numbers for numpy's parser: the channel takes the JSON path, not an exception."""
+    path = tmp_path / "flags.mcap"
+    rec = Recorder(path, flush_interval=0.02)
+    amps = rec.define_channel("/amps", {"enable1": "", "fault1": "", "current1": "A"})
+    for k in range(50):
+        amps.write(k * 1e-3, [k > 10, False, 0.1 * k])
+        rec.tick(k * 1e-3)
+    rec.close()
+    ref = read_channels_walk(path, ("/amps",))
+    fast = read_channels(path, ("/amps",))
+    assert_same(fast, ref)
+    assert list(fast.channels["/amps"]["enable1"][9:13]) == [False, False, True, True]

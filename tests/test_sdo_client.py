@@ -7,6 +7,7 @@ literal from this file, not something our codec made.
 
 from __future__ import annotations
 
+import time
 import uuid
 
 import can
@@ -146,3 +147,42 @@ def test_literal_expedited_download_frame(raw):
     server.script[H("2385600080841e00")] = [H("6085600000000000")]
     sdo.write(0x6085, 0, 2_000_000)
     assert server.requests == [H("2385600080841e00")]
+
+
+def _last_request(server: RawServer, timeout: float = 2.0) -> bytes:
+    """The server's last request once an abort has reached its notifier thread (or the last one at timeout)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not (server.requests and server.requests[-1][:1] == H("80")):
+        time.sleep(0.005)
+    return server.requests[-1]
+
+
+def test_a_server_that_never_sends_the_last_segment_is_aborted(raw):
+    """Segments past the announced size (or past MAX_UPLOAD unannounced) end the transfer with an abort."""
+    server, sdo = raw
+    server.script[H("4008100000000000")] = [H("4108100009000000")]  # announces 9 bytes
+    server.script[H("6000000000000000")] = [H("00") + b"Copley "]  # 7 bytes, not last
+    server.script[H("7000000000000000")] = [H("10") + b"Control"]  # 7 more, still not last
+    with pytest.raises(SdoProtocolError, match=r"upload of 0x1008:00 on node 5: 14 bytes and no last segment, "
+                                               r"more than the 9 announced"):
+        sdo.upload(0x1008)
+    assert _last_request(server) == H("8008100005000405")  # abort, CiA 301 0x05040005 out of memory
+
+
+def test_an_unannounced_upload_stops_at_the_cap(raw, monkeypatch):
+    server, sdo = raw
+    monkeypatch.setattr(SdoClient, "MAX_UPLOAD", 20)
+    server.script[H("4008100000000000")] = [H("4008100000000000")]  # segmented, size not indicated
+    server.script[H("6000000000000000")] = [H("00") + b"abcdefg"]
+    server.script[H("7000000000000000")] = [H("10") + b"hijklmn"]
+    with pytest.raises(SdoProtocolError, match=r"21 bytes and no last segment, more than the 20 taken"):
+        sdo.upload(0x1008)
+    assert _last_request(server)[:1] == H("80") and len(server.requests) == 5
+
+
+def test_an_announced_size_beyond_the_cap_is_refused_at_once(raw):
+    server, sdo = raw
+    server.script[H("4008100000000000")] = [H("41081000") + (10**6).to_bytes(4, "little")]
+    with pytest.raises(SdoProtocolError, match=r"announced 1000000 bytes, more than the 65536 taken"):
+        sdo.upload(0x1008)
+    assert _last_request(server) == H("8008100005000405")

@@ -88,6 +88,7 @@ class SdoProtocolError(SdoError):
 
 _REQ = struct.Struct("<BHB4s")
 ABORT_TIMEOUT = 0x05040000  # CiA 301: SDO protocol timed out
+ABORT_OUT_OF_MEMORY = 0x05040005  # CiA 301: out of memory
 
 
 class SdoClient:
@@ -100,6 +101,10 @@ class SdoClient:
     as an answer that arrives after its transfer timed out, is ignored and
     counted in :attr:`stale`.
     """
+
+    #: the most a segmented upload takes (bytes): our largest object is far smaller, and a server
+    #: that keeps sending segments (or announces more) is aborted with CiA 301's "out of memory"
+    MAX_UPLOAD = 65536
 
     def __init__(self, port: CanPort, node_id: int, timeout: float = 0.5, od: ObjectDictionary | None = None):
         if not 1 <= node_id <= 127:
@@ -181,6 +186,11 @@ class SdoClient:
                 return resp[4:8], False
             return resp[4:8 - ((cmd >> 2) & 0x03)], True
         size = int.from_bytes(resp[4:8], "little") if cmd & 0x01 else None
+        limit = self.MAX_UPLOAD if size is None else min(size, self.MAX_UPLOAD)
+        if size is not None and size > self.MAX_UPLOAD:
+            self._abort(index, sub, ABORT_OUT_OF_MEMORY)
+            raise self._error(SdoProtocolError, "upload", index, sub,
+                              f"the server announced {size} bytes, more than the {self.MAX_UPLOAD} taken")
         data = bytearray()
         toggle = 0
         while True:
@@ -189,6 +199,11 @@ class SdoClient:
             data += seg[1:8 - ((seg[0] >> 1) & 0x07)]
             if seg[0] & 0x01:
                 break
+            if len(data) > limit:
+                self._abort(index, sub, ABORT_OUT_OF_MEMORY)
+                raise self._error(SdoProtocolError, "upload", index, sub,
+                                  f"{len(data)} bytes and no last segment, more than the "
+                                  + (f"{size} announced" if size is not None else f"{self.MAX_UPLOAD} taken"))
             toggle ^= 1
         if size is not None and len(data) != size:
             raise self._error(SdoProtocolError, "upload", index, sub,
@@ -291,15 +306,29 @@ _EMCY = struct.Struct("<HB5s")
 
 
 class EmcyConsumer:
-    """EMCY frames (0x080 + node): ``on_emcy(code, error_register, manufacturer_bytes)``."""
+    """EMCY frames (0x080 + node): ``on_emcy(code, error_register, manufacturer_bytes)``.
 
-    def __init__(self, port: CanPort, node_id: int, on_emcy: Callable[[int, int, bytes], None]):
-        self.port, self.node_id, self.on_emcy = port, node_id, on_emcy
+    CiA 301 (7.2.7.3; docs/devices.md) gives the EMCY message 8 bytes: error code, error
+    register, 5 manufacturer bytes. A shorter frame goes to ``on_malformed(data)``
+    instead (counted in :attr:`malformed`); zero-padding it would read a
+    truncated error as whatever the padding says, a 1-byte ``00`` as an error reset.
+    Without ``on_malformed`` it is only counted.
+    """
+
+    def __init__(self, port: CanPort, node_id: int, on_emcy: Callable[[int, int, bytes], None],
+                 on_malformed: Callable[[bytes], None] | None = None):
+        self.port, self.node_id, self.on_emcy, self.on_malformed = port, node_id, on_emcy, on_malformed
         self.last: tuple[int, int, bytes] | None = None
+        self.malformed = 0
         port.subscribe(0x080 + node_id, self._on_frame)
 
     def _on_frame(self, msg) -> None:
-        data = bytes(msg.data).ljust(8, b"\0")
+        data = bytes(msg.data)
+        if len(data) != 8:
+            self.malformed += 1
+            if self.on_malformed is not None:
+                self.on_malformed(data)
+            return
         code, reg, manuf = _EMCY.unpack(data)
         self.last = (code, reg, manuf)
         self.on_emcy(code, reg, manuf)

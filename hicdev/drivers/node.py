@@ -48,7 +48,7 @@ class CanopenNode:
         self.od = canopen.import_od(eds, node_id)
         self.sdo = SdoClient(port, node_id, sdo_timeout, self.od)
         self._hb = HeartbeatConsumer(port, node_id, self._on_heartbeat)
-        self._emcy = EmcyConsumer(port, node_id, self._on_emcy)
+        self._emcy = EmcyConsumer(port, node_id, self._on_emcy, self._on_malformed_emcy)
         self._configured = False
         self._started = False          # NMT operational, as far as we know
         self._seen_operational = False # a heartbeat has confirmed it since
@@ -90,6 +90,13 @@ class CanopenNode:
             self._emit("emcy", f"EMCY 0x{code:04X} ({self.emcy_text(code)}), error register 0x{reg:02X}"
                        + (" (a warning: the drive can still brake)" if warning else ""),
                        disable_now=not warning, code=code, register=reg, manufacturer=manuf.hex())
+
+    def _on_malformed_emcy(self, data: bytes) -> None:
+        # a truncated error message from the device: when in doubt, the safe state
+        code = int.from_bytes(data[:2].ljust(2, b"\0"), "little")
+        self._emit("emcy", f"malformed EMCY from node {self.node_id}: {len(data)} bytes ({data.hex() or 'empty'}), "
+                   "CiA 301 gives it 8; taken as an error", disable_now=True, code=code, malformed=True,
+                   length=len(data))
 
     def emcy_text(self, code: int) -> str:
         """Meaning of an EMCY code (a profile adds its own codes)."""

@@ -434,7 +434,10 @@ def _numeric_rows(payloads: list[bytes], fields: list[str]) -> np.ndarray | None
     inside = (np.cumsum(quote, dtype=np.uint8) & 1).view(bool)  # parity of quotes so far
     blank = inside | quote | (buf == _COLON) | (buf == _OPEN) | (buf == _CLOSE) | (buf == _COMMA)
     buf[blank] = _SPACE
-    flat = np.fromstring(buf.tobytes(), dtype=np.float64, sep=" ")  # stops at the first non-number
+    try:
+        flat = np.fromstring(buf.tobytes(), dtype=np.float64, sep=" ")
+    except ValueError:  # a value that is no number, such as a JSON true or false
+        return None
     if flat.size != len(payloads) * len(fields):
         return None
     rows = flat.reshape(len(payloads), len(fields))

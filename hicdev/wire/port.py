@@ -169,13 +169,16 @@ class CanPort:
         return n
 
     def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:
-        """Poll until ``done()`` is true or ``timeout`` wall seconds pass; returns done()."""
+        """Poll until ``done()`` is true or ``timeout`` wall seconds pass; returns done().
+
+        Polls at least once, so a zero timeout still takes the frames already queued.
+        """
         deadline = self.wall() + timeout
         while not done():
             left = deadline - self.wall()
+            self.poll(min(max(left, 0.0), 0.005))
             if left <= 0:
                 return done()
-            self.poll(min(left, 0.005))
         return True
 
     def close(self) -> None:
