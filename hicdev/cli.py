@@ -244,6 +244,11 @@ def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: 
     from hicdev.rigfiles import resolve_protocol
     from hicdev.wire.bus import BusError
 
+    from hicdev.experiment.emg_calibration import run_if_calibration  # the EMG calibration (wrist rig)
+
+    if run_if_calibration(what, rig_file, lockstep=lockstep, seed=seed, out=out, overwrite=overwrite,
+                          record=not no_record, bus=bus, fifo=fifo, command=command, estop_key=_estop_key_thread):
+        return
     cfg = _load(rig_file, bus)
     try:
         path = resolve_protocol(what)
@@ -588,6 +593,10 @@ _register_bayesian()
 from hicdev.analysis.coactivation import analyze_coactivation as _coactivation  # noqa: E402  (chapter 5, 5.4.4)
 
 analyze.add_command(_coactivation)
+
+from hicdev.analysis.emg_calibration import analyze_emg_calibration as _emg_cal  # noqa: E402  (5.4.2)
+
+analyze.add_command(_emg_cal)
 
 from hicdev.display.command import display as _display  # noqa: E402  (hicdev display: docs/display.md)
 

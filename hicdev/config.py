@@ -395,6 +395,61 @@ class WristEmulatorConfig(_Strict):
     ground_truth: bool = True
 
 
+class EmgEmulatorConfig(_Strict):
+    """The emulated electrodes (hicdev/models/emg.py); figures assumed, typical of forearm surface EMG."""
+
+    mvc_torque: tuple[float, float] = Field((10.0, 10.0), description="N m of wrist torque FCR, ECRL make at full "
+                                            "activation (assumed); activation = |torque-calibrated a| / this")
+    mvc_rms_uv: tuple[float, float] = Field((250.0, 200.0), description="uV RMS of FCR, ECRL at full activation")
+    channel_gain: tuple[float, ...] = Field((1.0,) * 8, description="per board channel: electrode placement and "
+                                            "skin (the emulated participant's true gain follows from it)")
+    electrode_noise_uv: float = Field(2.0, ge=0, description="uV RMS, white")
+    mains_uv: float = Field(10.0, ge=0, description="uV amplitude of the 50 Hz pickup")
+
+    @field_validator("channel_gain")
+    @classmethod
+    def _eight(cls, v):
+        if len(v) != 8 or not all(g > 0 for g in v):
+            raise ValueError(f"channel_gain needs 8 values > 0 (one per board channel), got {list(v)}")
+        return v
+
+
+class EmgConfig(_Strict):
+    """Surface EMG of FCR and ECRL of both participants on one OpenBCI Cyton (docs/emg.md)."""
+
+    port: str = Field(description="the serial port (e.g. serial:/dev/ttyUSB0), or \"pty\": the Cyton emulator on a "
+                                  "pseudo-terminal, fed by the emulated participants (emulated rigs only)")
+    fcr: tuple[int, int] = Field((1, 3), description="board channel (1-8) of FCR of participant 1, 2")
+    ecrl: tuple[int, int] = Field((2, 4), description="board channel (1-8) of ECRL of participant 1, 2")
+    gains: tuple[int, ...] = Field((24,) * 8, description="programmable gain per board channel (1, 2, 4, 6, 8, 12, 24)")
+    baud: int = Field(115200, gt=0, description="the port's baud rate (the Cyton talks 115200 8-N-1)")
+    stall_timeout_s: float = Field(0.5, gt=0, description="no byte (or no valid packet) this long: the session "
+                                                          "stops safely")
+    emulator: EmgEmulatorConfig = Field(default_factory=EmgEmulatorConfig)
+
+    @field_validator("port")
+    @classmethod
+    def _port(cls, v):
+        if v != "pty":
+            from hicdev.wire.serial_port import SerialPortError, parse_port
+
+            try:
+                parse_port(v)
+            except SerialPortError as exc:
+                raise ValueError(f"{exc}, or \"pty\" for the emulator") from None
+        return v
+
+    @model_validator(mode="after")
+    def _check(self):
+        used = [*self.fcr, *self.ecrl]
+        if not all(1 <= c <= 8 for c in used) or len(set(used)) != 4:
+            raise ValueError(f"emg.fcr, emg.ecrl: four different board channels 1-8, got fcr {list(self.fcr)}, "
+                             f"ecrl {list(self.ecrl)}")
+        if len(self.gains) != 8 or any(g not in (1, 2, 4, 6, 8, 12, 24) for g in self.gains):
+            raise ValueError(f"emg.gains: 8 gains, each 1, 2, 4, 6, 8, 12 or 24, got {list(self.gains)}")
+        return self
+
+
 class WristRigSection(_Strict):
     name: str
     kind: Literal["wrist-dyad"]
@@ -423,11 +478,15 @@ class WristDyadConfig(_Strict):
     coupling: CouplingConfig = Field(default_factory=CouplingConfig)
     emulator: WristEmulatorConfig = Field(default_factory=WristEmulatorConfig)
     display: DisplayConfig = Field(default_factory=DisplayConfig)
+    emg: EmgConfig | None = Field(None, description="surface EMG on a Cyton (docs/emg.md); absent: no EMG")
     source: str = Field("", exclude=True)
     text: str = Field("", exclude=True)
 
     @model_validator(mode="after")
     def _check(self):
+        if self.emg is not None and self.emg.port == "pty" and not self.rig.emulated:
+            raise ValueError("emg.port: \"pty\" (the Cyton emulator) needs an emulated rig (rig.emulated = true); "
+                             "name the board's serial port, e.g. serial:/dev/ttyUSB0")
         if sorted(self.handles) != ["h1", "h2"]:
             raise ValueError(f"handles must be exactly h1 and h2, got {sorted(self.handles)}")
         if set(self.emulator.participants) - {"h1", "h2"}:

@@ -152,6 +152,8 @@ class Session:
             t0 = self.t0_monotonic
             self.rig.port.now = lambda: time.monotonic() - t0
         self.rig.port.taps.extend(frame_taps)
+        if hasattr(self.rig, "attach_recorder"):  # a rig with more than CAN devices records them itself (EMG)
+            self.rig.attach_recorder(self.recorder)
         if safety_factory is not None:
             self.safety = safety_factory(self.rig, self._event)
         else:

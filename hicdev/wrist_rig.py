@@ -6,9 +6,12 @@ the two handles' emulated nodes on a bus (in-process lockstep, or a thread);
 one port (each handle: a CiA 406 encoder, a CiA 401 I/O module and the
 amplifier actuator on it), talking to whatever answers: those emulators, an
 emulator in another process (``hicdev emulate wrist-dyad``) or the real rig.
+A rig file's ``[emg]`` adds the EMG board (:class:`~hicdev.wrist_emg.WristEmg`).
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 from hicdev.config import WristDyadConfig
 from hicdev.devices import DeviceError, DeviceEvent
@@ -75,6 +78,7 @@ class WristDyadRig:
         self.events: list[DeviceEvent] = []
         self.event_sinks: list = []
         self.emulator: EmulatedWristDyad | None = None
+        self.emg = None
         spec = parse_bus(config.rig.bus)
         hub = lockstep and self.emulate and spec.interface == "virtual"
         self.port = CanPort(open_bus(spec, lockstep=hub))
@@ -96,6 +100,12 @@ class WristDyadRig:
                 self.actuators.append(AmplifierActuator(io, f"{name} actuator", hw.torque_constant, hw.peak_current,
                                                         hw.sensor_capacity, torque_limit=config.limits.torque_limit,
                                                         events=self._event))
+            if config.emg is not None:
+                from hicdev.wrist_emg import WristEmg
+
+                seed = int(np.random.SeedSequence([config.emulator.seed, 12]).generate_state(1)[0])
+                self.emg = WristEmg(config, lockstep=lockstep, participants=self.participant,
+                                    now=lambda: self.port.now(), on_event=self._event, seed=seed)
         except Exception:
             self.close()
             raise
@@ -103,7 +113,7 @@ class WristDyadRig:
     @property
     def devices(self) -> list:
         """What the control loop reads each cycle (and waits for after SYNC)."""
-        return [*self.encoders, *self.actuators]
+        return [*self.encoders, *self.actuators, *([self.emg] if self.emg is not None else [])]
 
     @property
     def participant(self):
@@ -111,6 +121,11 @@ class WristDyadRig:
         if self.emulator is not None:
             return [h.participant for h in self.emulator.handles]
         return None
+
+    def attach_recorder(self, recorder) -> None:
+        """The session's recording: the EMG channels go there (called by :class:`~hicdev.session.Session`)."""
+        if self.emg is not None:
+            self.emg.attach(recorder)
 
     def _event(self, ev: DeviceEvent) -> None:
         self.events.append(ev)
@@ -125,6 +140,8 @@ class WristDyadRig:
                 dev.configure()
         if self.lockstep and not self.emulate:
             self.check_peer_runs_lockstep()
+        if self.emg is not None:
+            self.emg.start()
         for act in self.actuators:
             act.enable()
 
@@ -171,6 +188,13 @@ class WristDyadRig:
                 pass  # best effort on a dead bus; the other handle still gets its stop
             except BaseException as exc:  # Ctrl-C: finish the safe state first
                 pending = pending or exc
+        emg, self.emg = getattr(self, "emg", None), None
+        if emg is not None:  # after the stop: the recorded samples and the envelope go to the recording
+            try:
+                emg.close()
+            except Exception as exc:
+                if self.event_sinks:
+                    self._event(DeviceEvent("emg", "close_failed", f"emg: {exc}", self.port.now(), {}, False))
         for dev in [*getattr(self, "io", []), *getattr(self, "encoders", [])]:
             try:
                 dev.close()

@@ -187,11 +187,17 @@ class CytonBoard:
     bytes that never frame, a port that closes) are :class:`DeviceEvent` s to
     ``on_event`` and in :attr:`events`; they never raise out of :meth:`read`,
     and samples parsed before them are still read.
+
+    ``clock`` stamps arrivals, events and the stall watch (default the monotonic
+    wall clock; a lockstep session gives its control time, so that a pause of
+    the host is no stall). ``supervise_in_reader=False`` leaves the stall watch
+    to the caller's :meth:`supervise` (deterministic in lockstep).
     """
 
     def __init__(self, port: str, name: str = "emg", channels: tuple[str, ...] | None = None,
                  gains: tuple[int, ...] = (DEFAULT_GAIN,) * CHANNELS, on_event: EventSink | None = None,
-                 stall_timeout: float = 0.5, reply_timeout: float = 3.0, baudrate: int = BAUD):
+                 stall_timeout: float = 0.5, reply_timeout: float = 3.0, baudrate: int = BAUD,
+                 clock=time.monotonic, supervise_in_reader: bool = True):
         if len(gains) != CHANNELS:
             raise ValueError(f"{name}: {CHANNELS} gains needed, got {len(gains)}")
         for g in gains:
@@ -207,6 +213,9 @@ class CytonBoard:
         self.stall_timeout = stall_timeout
         self.reply_timeout = reply_timeout
         self.baudrate = baudrate
+        self.clock = clock
+        self.supervise_in_reader = supervise_in_reader
+        self.stream_bytes = 0  # bytes taken off the port and parsed since start()
         self._last_byte = self._last_frame = 0.0
         self._reported: str | None = None
         self.events: list[DeviceEvent] = []
@@ -217,6 +226,7 @@ class CytonBoard:
         self._seq = _Sequencer()
         self._queue: collections.deque = collections.deque()
         self._cond = threading.Condition()
+        self._parse_lock = threading.RLock()  # the reader parses; supervise() may flush from another thread
         self._thread: threading.Thread | None = None
         self._running = False
         self._alive = False
@@ -250,7 +260,8 @@ class CytonBoard:
         self._parser = PacketParser()
         self._seq = _Sequencer()
         self._running = True
-        self._last_byte = self._last_frame = time.monotonic()
+        self.stream_bytes = 0
+        self._last_byte = self._last_frame = self.clock()
         self._reported = None
         self._write(b"b")
         self._thread = threading.Thread(target=self._reader, name=f"{self.name}-reader", daemon=True)
@@ -302,6 +313,34 @@ class CytonBoard:
         counts = np.array([r[1] for r in rows], dtype=np.int64)
         return EmgBlock(index, counts * self._scale, np.array([r[2] for r in rows]))
 
+    def wait_stream_bytes(self, n: int, timeout: float) -> bool:
+        """Wait up to ``timeout`` s until ``n`` bytes of the stream are parsed (lockstep: all the emulator
+        wrote); False if the reader stopped or the time ran out first."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self.stream_bytes < n and self._running:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return self.stream_bytes >= n
+
+    def supervise(self, now: float | None = None) -> None:
+        """The stall watch: a critical event once no byte, or no valid packet, came for ``stall_timeout``."""
+        if not self._running:
+            return
+        now = self.clock() if now is None else now
+        quiet, unframed = now - self._last_byte, now - self._last_frame
+        if quiet > self.stall_timeout and self._reported != "stalled":
+            self._reported = "stalled"
+            self._flush_held(now)
+            self._event("stalled", f"no byte on {self.port} for {quiet:.2f} s while streaming")
+        elif unframed > self.stall_timeout >= quiet and self._reported != "garbled":
+            self._reported = "garbled"
+            self._event("garbled", f"bytes on {self.port} but no valid packet for {unframed:.2f} s "
+                        f"({self._parser.skipped} bytes skipped): wrong baud rate or framing? "
+                        f"(the Cyton talks {BAUD} 8-N-1)")
+
     # -- internals ---------------------------------------------------------------------------------
     def _reader(self) -> None:
         while self._running and self._pump():
@@ -321,26 +360,20 @@ class CytonBoard:
         except (OSError, serial.SerialException, TypeError, AttributeError, ValueError) as exc:
             self._end("port_closed", f"port {self.port} closed or vanished: {exc}")
             return False
-        now = time.monotonic()
+        now = self.clock()
         if data:
             self._last_byte = now
-            rows = self._parse(data, now)
+            with self._parse_lock:
+                rows = self._parse(data, now)
             if rows:
                 self._last_frame = now
                 self._reported = None
-                with self._cond:
-                    self._queue.extend(rows)
-                    self._cond.notify_all()
-        quiet, unframed = now - self._last_byte, now - self._last_frame
-        if quiet > self.stall_timeout and self._reported != "stalled":
-            self._reported = "stalled"
-            self._flush_held(now)
-            self._event("stalled", f"no byte on {self.port} for {quiet:.2f} s while streaming")
-        elif unframed > self.stall_timeout >= quiet and self._reported != "garbled":
-            self._reported = "garbled"
-            self._event("garbled", f"bytes on {self.port} but no valid packet for {unframed:.2f} s "
-                        f"({self._parser.skipped} bytes skipped): wrong baud rate or framing? "
-                        f"(the Cyton talks {BAUD} 8-N-1)")
+            with self._cond:
+                self._queue.extend(rows)
+                self.stream_bytes += len(data)
+                self._cond.notify_all()
+        if self.supervise_in_reader:
+            self.supervise(now)
         return True
 
     def _parse(self, data: bytes, now: float) -> list[tuple[int, np.ndarray, float]]:
@@ -367,6 +400,10 @@ class CytonBoard:
         return index, packet.counts, now
 
     def _flush_held(self, now: float) -> None:
+        with self._parse_lock:
+            self._flush_held_locked(now)
+
+    def _flush_held_locked(self, now: float) -> None:
         rows = [self._row(i, p, lost, now) for q in self._parser.flush() for i, p, lost in self._seq.push(q)]
         rows += [self._row(i, p, lost, now) for i, p, lost in self._seq.flush()]
         if rows:
@@ -379,16 +416,16 @@ class CytonBoard:
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
         self._thread = None
-        self._flush_held(time.monotonic())
+        self._flush_held(self.clock())
 
     def _end(self, kind: str, message: str) -> None:
         self._alive = False
         self._running = False
-        self._flush_held(time.monotonic())
+        self._flush_held(self.clock())
         self._event(kind, message)
 
     def _event(self, kind: str, message: str, critical: bool = True, **data) -> None:
-        ev = DeviceEvent(self.name, kind, f"{self.name}: {message}", time.monotonic(), data, critical)
+        ev = DeviceEvent(self.name, kind, f"{self.name}: {message}", self.clock(), data, critical)
         self.events.append(ev)
         if self.on_event is not None:
             self.on_event(ev)

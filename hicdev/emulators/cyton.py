@@ -92,6 +92,7 @@ class CytonEmulator:
         self.streaming = False
         self.counter = 0
         self.sent = 0                # samples generated since the stream started
+        self.stream_bytes = 0        # stream bytes written to the pty since the stream started
         self.t_start = 0.0           # time of the stream start (simulated or monotonic)
         self._t = 0.0                # lockstep: the last advanced time
         self._origin = time.monotonic()
@@ -130,6 +131,11 @@ class CytonEmulator:
                 return 0
             due = math.floor(round((t - self.t_start) / self.period, 9))
             return self._emit(due - self.sent)
+
+    def now(self) -> float:
+        """The emulator's time: the last advanced time in lockstep, monotonic seconds since it was made else
+        (the times its activation source is asked for)."""
+        return self._t if self.lockstep else time.monotonic() - self._origin
 
     def set_electrode_fault(self, kind: str, channel: int, on: bool = True) -> None:
         with self._lock:
@@ -221,6 +227,7 @@ class CytonEmulator:
             self.streaming = True
             self.counter = 0
             self.sent = 0
+            self.stream_bytes = 0
             self.t_start = self._t if self.lockstep else time.monotonic()
             self._wake.set()
         elif ch == b"s":
@@ -285,7 +292,7 @@ class CytonEmulator:
         if self.record:
             self._hist.append((k, t, counters, uv, counts, np.tile(self.gains, (n, 1)), damaged))
         if chunks:
-            self._write(b"".join(chunks))
+            self.stream_bytes += self._write(b"".join(chunks))
         return n
 
     def _wire_faults(self, packet: bytes) -> tuple[bytes, bool]:
@@ -303,9 +310,10 @@ class CytonEmulator:
         return out, hurt
 
     # -- the line ------------------------------------------------------------------------------------
-    def _write(self, data: bytes) -> None:
+    def _write(self, data: bytes) -> int:
+        """Send ``data`` as the line carries it; the number of bytes that reached the pty."""
         if self._closed.is_set():
-            return
+            return 0
         data = transmit(data, BOARD_LINE, self.line_settings())
         if not self.lockstep:  # the line carries 10 bits per byte at 115200 baud
             now = time.monotonic()
@@ -320,10 +328,11 @@ class CytonEmulator:
                 view = view[n:]
             except BlockingIOError:
                 if not self.lockstep:
-                    return  # nobody reads: a real board's bytes are lost in the dongle too
+                    break  # nobody reads: a real board's bytes are lost in the dongle too
                 select.select([], [self._master], [], 0.05)
             except OSError:
-                return
+                break
+        return len(data) - len(view)
 
     def _guard(self, fn):
         def run():

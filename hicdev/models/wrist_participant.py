@@ -23,7 +23,13 @@ Trial events (:meth:`instruct`):
   "partner_scenario": "clean"|"noisy"}``; optional ``"sigma_v"`` and
   ``"partner_sigma_v"`` (rad) instead of the scenarios, ``"k_vc"`` (Nm/rad);
 - ``{"event": "trial_end"}``: the wrist relaxes (torque 0) until the next start;
-- ``{"cue": str}``, alone or with an event: kept in the ground truth.
+- ``{"cue": str}``, alone or with an event: kept in the ground truth;
+- ``{"event": "isometric", "torque": float | None}``: the isometric mode of the EMG
+  calibration (5.4.2): the handle is held, the participant produces the shown
+  torque (N m, flexion positive; None: rest) through FCR and ECRL, reaching it
+  on a first-order lag of :data:`ISOMETRIC_TAU_S`, its stiffness at rest
+  (``k_w_start``) setting the coactivation both muscles carry (eq. 5.37-5.38);
+  ``{"event": "isometric_end"}`` leaves the mode (so does a trial start).
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ from hicdev.models.wrist_fit import load_scenarios
 from hicdev.models.wrist_tracker import Tracker
 
 SCENARIOS = ("clean", "noisy")
+#: how fast a held torque reaches the shown one (s); assumed (a visually guided isometric contraction)
+ISOMETRIC_TAU_S = 0.15
 _START_KEYS = {"event", "scenario", "coupled", "partner_scenario", "sigma_v", "partner_sigma_v", "k_vc", "cue"}
 
 
@@ -73,6 +81,7 @@ class WristParticipant:
         self._trial: dict = {}
         self._torque = 0.0
         self._tick = 0
+        self._isometric: float | None = None  # the shown torque in the isometric mode (0 at rest), else None
         self.t = 0.0
         self.cue = ""
 
@@ -82,6 +91,7 @@ class WristParticipant:
         """Before the first step: relaxed, no trial."""
         self.t = float(t)
         self._tracker, self._trial, self._torque, self._tick = None, {}, 0.0, 0
+        self._isometric = None
         self._ready = True
 
     def instruct(self, instruction: dict) -> None:
@@ -94,6 +104,11 @@ class WristParticipant:
             self._start_trial(ins)
         elif event == "trial_end":
             self._tracker, self._trial, self._torque = None, {}, 0.0
+        elif event == "isometric":
+            self._tracker, self._trial = None, {}
+            self._isometric = 0.0 if ins.get("torque") is None else float(ins["torque"])
+        elif event == "isometric_end":
+            self._isometric, self._torque = None, 0.0
 
     @staticmethod
     def validate(instruction: dict, scenarios: dict | None = None) -> dict:
@@ -108,13 +123,22 @@ class WristParticipant:
             if extra:
                 raise ValueError(f"instruction keys {sorted(extra)} need an 'event' (trial_start or trial_end)")
             return instruction
-        if event == "trial_end":
+        if event == "isometric":
+            extra = set(instruction) - {"event", "torque", "cue"}
+            torque = instruction.get("torque")
+            if extra:
+                raise ValueError(f"isometric takes only torque (and cue), not {sorted(extra)}")
+            if torque is not None and (isinstance(torque, bool) or not isinstance(torque, (int, float))
+                                       or not math.isfinite(torque)):
+                raise ValueError(f"isometric torque must be a finite N m or None (rest), got {torque!r}")
+            return instruction
+        if event in ("trial_end", "isometric_end"):
             extra = set(instruction) - {"event", "cue"}
             if extra:
                 raise ValueError(f"trial_end takes no {sorted(extra)}")
             return instruction
         if event != "trial_start":
-            raise ValueError(f"unknown event {event!r}; known: trial_start, trial_end")
+            raise ValueError(f"unknown event {event!r}; known: trial_start, trial_end, isometric, isometric_end")
         extra = set(instruction) - _START_KEYS
         if extra:
             raise ValueError(f"trial_start does not take {sorted(extra)}; it takes {sorted(_START_KEYS)}")
@@ -150,6 +174,11 @@ class WristParticipant:
             raise ValueError(f"step dt = {dt!r} s differs from the participant's control_period "
                              f"{self.control_period!r} s")
         self.t = t + dt
+        if self._isometric is not None:
+            if self._tick % self._per_sample == 0:
+                self._torque += (self._isometric - self._torque) * -math.expm1(-self.p.ts / ISOMETRIC_TAU_S)
+            self._tick += 1
+            return self._torque
         tracker = self._tracker
         if tracker is None:
             return 0.0
@@ -167,6 +196,11 @@ class WristParticipant:
     def ground_truth(self) -> dict:
         """Model state now; the trial's SDs and the oracle's inputs included."""
         tr = self._tracker
+        if self._isometric is not None:
+            a_fcr, a_ecrl = wrist.muscle_activations(np.array([self._torque]), np.array([self.p.k_w_start]), self.p)
+            return {"t": self.t, "trial": False, "isometric": True, "torque_target": self._isometric,
+                    "torque": self._torque, "k_w": self.p.k_w_start, "cue": self.cue,
+                    "a_fcr": float(a_fcr[0]), "a_ecrl": float(a_ecrl[0])}
         if tr is None:
             return {"t": self.t, "trial": False, "torque": 0.0, "cue": self.cue}
         a_fcr, a_ecrl = tr.activations()
@@ -196,6 +230,7 @@ class WristParticipant:
         params = self.p
         if "k_vc" in ins:
             params = dataclasses.replace(params, k_vc=float(ins["k_vc"]))
+        self._isometric = None
         self._tracker = Tracker(params, 1, sigma_v, rng, partner_sigma_v=partner,
                                 sigma_vc=self.scenarios["sigma_vc"], steady_state=True)
         self._trial = {"k_vc": params.k_vc}
