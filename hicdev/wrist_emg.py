@@ -10,9 +10,12 @@ closes it records the processed envelope (:func:`hicdev.analysis.emg.envelope`,
 The clock (docs/emg.md, "The clock"): in lockstep the emulator in this process
 is advanced to each step's control time and the step waits until the driver
 has parsed every byte it wrote, so sample k is at ``t_start + (k + 1) / 250``
-exactly; in real time the host's arrival times are fitted by
-:func:`~hicdev.analysis.emg.fit_sample_clock` (offset and drift), refitted
-every :data:`REFIT_S`, and each fit is an ``emg.clock`` event.
+exactly; in real time the host's monotonic arrival times are fitted by
+:func:`~hicdev.analysis.emg.fit_sample_clock` (the board's start and its
+crystal's drift), refitted every :data:`REFIT_S` (each fit an ``emg.clock``
+event), and a sample's monotonic time goes onto control time with the
+offset of the cycle that records it (control time lags the wall by the
+deadlines a starved loop skipped).
 
 With ``emg.port = "pty"`` the Cyton emulator serves a pseudo-terminal here,
 fed by the emulated participants' torque-calibrated activations (ground truth
@@ -39,7 +42,8 @@ ENVELOPE_TOPIC = "/emg/envelope"
 CLOCK_EVENT = "emg.clock"
 MUSCLES = ("fcr1", "ecrl1", "fcr2", "ecrl2")  # participant 1 then 2 (handles h1, h2)
 STEP_S = 0.01        # control time between two reads of the board
-REFIT_S = 2.0        # real time: the clock is refitted this often
+REFIT_S = 10.0       # real time: the clock is refitted this often ...
+FIT_SAMPLES = 5000   # ... on the latest this many arrivals (20 s; a fit costs milliseconds of the loop)
 FIRST_FIT_S = 1.0    # real time: samples are held until this much stream has arrived, then fitted
 WAIT_S = 10.0        # lockstep: wall seconds a step waits for the reader (only a hung reader reaches it)
 _GAIN_SEED, _GAIN_SECONDS = 20261216, 240.0  # the noise-free run behind the true gains
@@ -147,7 +151,8 @@ class WristEmg:
         self._next_step = None
         self._idx: list[np.ndarray] = []
         self._uv: list[np.ndarray] = []
-        self._arrival: list[np.ndarray] = []
+        self._arrival: list[np.ndarray] = []   # real time: host monotonic arrival times
+        self._times: list[np.ndarray] = []     # control times of the samples recorded
         self._held: list[tuple[np.ndarray, np.ndarray]] = []  # real time: rows before the first clock fit
         self.clock = None
         self._next_fit = None
@@ -233,20 +238,21 @@ class WristEmg:
             self._take(block, t)
 
     def _take(self, block, t: float) -> None:
-        self._idx.append(block.index)
-        self._uv.append(block.uv)
         if self.lockstep:
             self._write(block.index, block.uv, self._lockstep_times(block.index))
             return
-        # host monotonic -> control time: control time runs with the wall in real time
-        self._arrival.append(block.host_time - (time.monotonic() - self._now()))
+        self._arrival.append(block.host_time)
         self._held.append((block.index, block.uv))
         if self.clock is None and sum(len(a) for a in self._arrival) < FIRST_FIT_S * 250:
             return
         if self.clock is None or t >= self._next_fit:
             self._fit(t)
+        self._write_held()
+
+    def _write_held(self) -> None:
+        offset = time.monotonic() - self._now()  # monotonic -> control time, this cycle
         for index, uv in self._held:
-            self._write(index, uv, self.clock.times(index))
+            self._write(index, uv, self.clock.times(index) - offset)
         self._held = []
 
     def _lockstep_times(self, index: np.ndarray) -> np.ndarray:
@@ -260,13 +266,18 @@ class WristEmg:
     def _fit(self, t: float) -> None:
         from hicdev.analysis.emg import fit_sample_clock
 
-        index, arrival = np.concatenate(self._idx), np.concatenate(self._arrival)
-        self.clock = fit_sample_clock(index, arrival, 250.0)
+        index = np.concatenate([*self._idx, *(i for i, _ in self._held)])
+        arrival = np.concatenate(self._arrival)
+        self.clock = fit_sample_clock(index[-FIT_SAMPLES:], arrival[-FIT_SAMPLES:], 250.0)
         self._next_fit = t + REFIT_S
-        self._record_event(t, CLOCK_EVENT, {"start": self.clock.start, "period": self.clock.period,
+        offset = time.monotonic() - self._now()
+        self._record_event(t, CLOCK_EVENT, {"start": self.clock.start - offset, "period": self.clock.period,
                                             "drift_ppm": self.clock.drift_ppm, "samples": int(index.size)})
 
     def _write(self, index: np.ndarray, uv: np.ndarray, times: np.ndarray) -> None:
+        self._idx.append(index)
+        self._uv.append(uv)
+        self._times.append(times)
         if self._raw_ch is None:
             return
         for k, ts, row in zip(index.tolist(), times.tolist(), uv.tolist()):
@@ -281,15 +292,10 @@ class WristEmg:
             self.recorder.event(t, kind, **fields)
 
     def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(index, uv (n, 8), control time) of every sample read so far."""
+        """(index, uv (n, 8), control time) of every sample recorded so far."""
         if not self._idx:
             return np.zeros(0, np.int64), np.zeros((0, 8)), np.zeros(0)
-        index = np.concatenate(self._idx)
-        uv = np.concatenate(self._uv)
-        if self.clock is None and not self.lockstep and index.size >= 2:
-            self._fit(self._now())
-        times = self.clock.times(index) if self.clock is not None else np.full(index.size, np.nan)
-        return index, uv, times
+        return np.concatenate(self._idx), np.concatenate(self._uv), np.concatenate(self._times)
 
     def finish(self) -> None:
         """Stop the stream; the samples not yet recorded and the envelope go to the recording. Idempotent."""
@@ -309,11 +315,10 @@ class WristEmg:
             block = self.board.read(0, timeout=0.0)
             if block.index.size:
                 self._take(block, self.t)
+        if self._held and sum(len(i) for i, _ in self._held) >= 2:  # real time, too short for the first fit
+            self._fit(self.t)
+            self._write_held()
         index, uv, times = self.samples()
-        if self._held and self.clock is not None:
-            for i, u in self._held:
-                self._write(i, u, self.clock.times(i))
-            self._held = []
         if self._env_ch is None or index.size == 0:
             return
         from hicdev.analysis.emg import envelope

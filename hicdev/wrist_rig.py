@@ -133,15 +133,16 @@ class WristDyadRig:
             sink(ev)
 
     def bring_up(self, find_timeout: float = 3.0) -> None:
-        """Find and configure every node (encoders zeroed here), then enable both amplifiers at zero torque."""
+        """Start the EMG stream, find and configure every node (encoders zeroed here), then enable both amplifiers
+        at zero torque."""
+        if self.emg is not None:  # first: its soft reset takes 0.5 s in which nobody reads the CAN heartbeats
+            self.emg.start()
         for enc, io in zip(self.encoders, self.io):
             for dev in (enc, io):
                 dev.find(find_timeout)
                 dev.configure()
         if self.lockstep and not self.emulate:
             self.check_peer_runs_lockstep()
-        if self.emg is not None:
-            self.emg.start()
         for act in self.actuators:
             act.enable()
 
