@@ -165,7 +165,7 @@ def test_cli_refuses_bad_sessions_with_one_line(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("participant,condition,trial,abs_a_ra,a_ca\nleft,CC,0,1,1\n")
     for args, message in (([str(bad)], "missing ['abs_error_deg']"),
-                          ([str(tmp_path / "s.mcap")], "not built yet"),
+                          ([str(tmp_path / "s.mcap")], "cannot read the recording"),
                           ([str(tmp_path / "nothing.csv")], "cannot read")):
         result = CliRunner().invoke(main, ["analyze", "coactivation", *args])
         assert result.exit_code == 1 and message in result.output, result.output
