@@ -100,7 +100,7 @@ class WristDyadRig:
                 self.actuators.append(AmplifierActuator(io, f"{name} actuator", hw.torque_constant, hw.peak_current,
                                                         hw.sensor_capacity, torque_limit=config.limits.torque_limit,
                                                         events=self._event))
-            if config.emg is not None:
+            if config.emg is not None and (config.emg.port != "pty" or self.emulate):  # "pty": emulators here
                 from hicdev.wrist_emg import WristEmg
 
                 seed = int(np.random.SeedSequence([config.emulator.seed, 12]).generate_state(1)[0])
