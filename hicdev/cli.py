@@ -247,7 +247,8 @@ def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: 
     from hicdev.experiment.emg_calibration import run_if_calibration  # the EMG calibration (wrist rig)
 
     if run_if_calibration(what, rig_file, lockstep=lockstep, seed=seed, out=out, overwrite=overwrite,
-                          record=not no_record, bus=bus, fifo=fifo, command=command, estop_key=_estop_key_thread):
+                          record=not no_record, bus=bus, fifo=fifo, command=command, estop_key=_estop_key_thread,
+                          unsupported={"--resume": resume, "--live": live, "--lsl": lsl}):
         return
     cfg = _load(rig_file, bus)
     try:

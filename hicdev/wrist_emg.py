@@ -26,6 +26,7 @@ safely through the rig's supervisor; resyncs and gaps are recorded.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import threading
@@ -149,6 +150,7 @@ class WristEmg:
         self.recorder = None
         self._raw_ch = self._env_ch = None
         self._next_step = None
+        self._pending_events: collections.deque = collections.deque()  # from the board's reader thread
         self._idx: list[np.ndarray] = []
         self._uv: list[np.ndarray] = []
         self._arrival: list[np.ndarray] = []   # real time: host monotonic arrival times
@@ -236,6 +238,7 @@ class WristEmg:
         block = board.read(0, timeout=0.0)
         if block.index.size:
             self._take(block, t)
+        self._deliver_events()
 
     def _take(self, block, t: float) -> None:
         if self.lockstep:
@@ -284,8 +287,14 @@ class WristEmg:
             self._raw_ch.write(ts, (k, *row))
 
     def _event(self, ev: DeviceEvent) -> None:
-        """Board events on control time (the board stamps its own clock)."""
-        self._on_event(dataclasses.replace(ev, time=self._now() if not self.lockstep else self.t))
+        """A board event, from whichever thread: kept for the control thread's next step."""
+        self._pending_events.append(ev)
+
+    def _deliver_events(self) -> None:
+        """The board's events to the rig (supervisor, recording), on the control thread, on control time."""
+        while self._pending_events:
+            ev = self._pending_events.popleft()
+            self._on_event(dataclasses.replace(ev, time=self.t))
 
     def _record_event(self, t: float, kind: str, fields: dict) -> None:
         if self.recorder is not None:
@@ -315,6 +324,7 @@ class WristEmg:
             block = self.board.read(0, timeout=0.0)
             if block.index.size:
                 self._take(block, self.t)
+            self._deliver_events()
         if self._held and sum(len(i) for i, _ in self._held) >= 2:  # real time, too short for the first fit
             self._fit(self.t)
             self._write_held()

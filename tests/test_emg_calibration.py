@@ -71,6 +71,11 @@ def test_bad_calibration_protocols_get_one_line_naming_the_field(tmp_path):
             load_calibration(f)
         assert msg in str(err.value) and "\n" not in str(err.value).strip(), str(err.value)
     assert load_calibration(ROOT / "protocols" / "emg_calibration.toml").duration == pytest.approx(2 + 8 * 9)
+    res = invoke("run", ROOT / "protocols" / "emg_calibration.toml", "--rig", RIG, "--lockstep", "--lsl",
+                 "--out", tmp_path / "x.mcap")
+    assert res.exit_code == 1 and "--lsl: not for the EMG calibration" in res.output
+    res = invoke("run", f, "--rig", RIG, "--lockstep", "--out", tmp_path / "x.mcap")  # the last bad file
+    assert res.exit_code == 1 and "hold_time" in res.output and not (tmp_path / "x.mcap").exists()
 
 
 @pytest.fixture(scope="module")

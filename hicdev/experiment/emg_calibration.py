@@ -92,13 +92,14 @@ def load_calibration(path: str | Path) -> CalibrationProtocol:
 
 
 def is_calibration_protocol(path: str | Path) -> bool:
+    """A file with a [calibration] table and no [task] (a trial protocol's) is a calibration protocol."""
     import tomllib
 
     try:
-        return "calibration" in tomllib.loads(Path(path).read_text()) and "task" not in tomllib.loads(
-            Path(path).read_text())
+        data = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError):
         return False
+    return "calibration" in data and "task" not in data
 
 
 class EmgCalibrationPhase:
@@ -295,11 +296,14 @@ def run_calibration_cli(proto_path: str, rig_file: str, *, lockstep: bool, seed:
         sys.exit(EXIT_SAFETY_STOP)
 
 
-def run_if_calibration(what: str, rig_file: str, **kwargs) -> bool:
+def run_if_calibration(what: str, rig_file: str, *, unsupported: dict | None = None, **kwargs) -> bool:
     """``hicdev run WHAT``: run WHAT if it is a calibration protocol file (True), else leave it (False).
 
-    The default rig (linear-axes) becomes the wrist rig (rigs/wrist-dyad.toml).
+    The default rig (linear-axes) becomes the wrist rig (rigs/wrist-dyad.toml); ``unsupported``
+    names options given that a calibration run does not take (refused, not ignored).
     """
+    import click
+
     from hicdev.rigfiles import resolve_protocol
 
     try:
@@ -308,6 +312,9 @@ def run_if_calibration(what: str, rig_file: str, **kwargs) -> bool:
         return False
     if not is_calibration_protocol(path):
         return False
+    given = [k for k, v in (unsupported or {}).items() if v]
+    if given:
+        raise click.ClickException(f"{', '.join(given)}: not for the EMG calibration (yet)")
     if rig_file == "linear-axes":
         from hicdev.cli_wrist import DEFAULT_RIG
 
@@ -317,8 +324,6 @@ def run_if_calibration(what: str, rig_file: str, **kwargs) -> bool:
     try:
         rig_file = resolve_rig(rig_file)
     except ConfigError as exc:
-        import click
-
         raise click.ClickException(str(exc)) from None
     run_calibration_cli(path, rig_file, **kwargs)
     return True
