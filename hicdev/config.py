@@ -405,6 +405,8 @@ class EmgEmulatorConfig(_Strict):
                                             "skin (the emulated participant's true gain follows from it)")
     electrode_noise_uv: float = Field(2.0, ge=0, description="uV RMS, white")
     mains_uv: float = Field(10.0, ge=0, description="uV amplitude of the 50 Hz pickup")
+    drift_ppm: float = Field(0.0, ge=-1000, le=1000, description="real time: the board's crystal error against "
+                                                                "the host clock, ppm")
 
     @field_validator("channel_gain")
     @classmethod

@@ -165,8 +165,9 @@ class WristEmg:
             from hicdev.emulators.cyton import CytonEmulator
 
             self.activations = ParticipantActivations(participants, self.cfg.emulator.mvc_torque)
+            drift = 0.0 if lockstep else self.cfg.emulator.drift_ppm  # lockstep: the board's clock is simulated
             self.emulator = CytonEmulator(self.activations, seed=seed, lockstep=lockstep,
-                                          model=emg_model_config(self.cfg))
+                                          model=emg_model_config(self.cfg), drift_ppm=drift)
             port = "serial:" + self.emulator.path
         clock = (lambda: self.t) if lockstep else time.monotonic
         labels = ["-"] * 8
