@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -237,3 +238,26 @@ def test_activations_satisfy_eq_5_37_and_5_38():
     assert np.all(a_fcr >= 0) and np.all(a_ecrl <= 0)  # FCR flexes, ECRL extends
     assert wrist.reciprocal_activation(a_fcr, a_ecrl) == pytest.approx(tau, abs=1e-12)
     assert wrist.coactivation(a_fcr, a_ecrl) == pytest.approx(k_w * P.coactivation_per_stiffness, rel=1e-12)
+
+
+@pytest.mark.parametrize("interaction", ["1", "2a", "2b", "3"])
+@pytest.mark.parametrize("partner", [None, 0.11])
+def test_scalar_step1_gives_the_steady_state_filters_torques(interaction, partner):
+    # step1 is the rig participant's step in floats; the numpy step on one column is the reference
+    p = dataclasses.replace(P, interaction=interaction)
+    ref = Tracker(p, 1, 0.04, np.random.default_rng(9), partner_sigma_v=partner, sigma_vc=0.012, steady_state=True)
+    fast = Tracker(p, 1, 0.04, np.random.default_rng(9), partner_sigma_v=partner, sigma_vc=0.012, steady_state=True)
+    theta = dtheta = 0.0
+    for k in range(1000):
+        target = wrist.multisine_target(1.547 + k * p.ts)
+        vc = 0.05 * np.sin(0.02 * k) if partner else 0.0  # a coupling torque: the model's input and its gap
+        a = float(ref.step(np.array([theta]), np.array([target]), np.array([vc]), np.array([abs(vc) / p.k_vc]))[0])
+        b = fast.step1(theta, float(target), vc, abs(vc) / p.k_vc)
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-12)
+        theta, dtheta = theta + p.ts * dtheta, dtheta + p.ts / p.inertia * a
+    for name in ("k_w", "e_hat", "tau_ra", "tau_ca"):
+        assert getattr(fast, name) == pytest.approx(getattr(ref, name), rel=1e-9, abs=1e-12), name
+    assert fast.kf.x == pytest.approx(ref.kf.x, rel=1e-9, abs=1e-12)
+    assert np.abs(fast.k_w - p.k_w_start).max() > 1.0 or interaction == "2b"  # the run modulated k_w
+    with pytest.raises(ValueError, match="step1 is the one-person steady-state step"):
+        Tracker(p, 1, 0.04, np.random.default_rng(9)).step1(0.0, 0.0, 0.0, 0.0)

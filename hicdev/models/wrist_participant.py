@@ -159,8 +159,7 @@ class WristParticipant:
             k_vc = self._trial["k_vc"]
             gap = abs(coupling_torque) / k_vc if tracker.coupled else 0.0
             vc = coupling_torque if tracker.coupled else 0.0
-            self._torque = float(tracker.step(np.array([angle]), np.array([target]), np.array([vc]),
-                                              np.array([gap]))[0])
+            self._torque = tracker.step1(angle, target, vc, gap)
         self._tick += 1
         return self._torque
 

@@ -41,7 +41,9 @@ class Tracker:
     The filter starts at its stationary covariance, where eq. 5.11-5.14 keep
     it; ``steady_state`` (n = 1 only) then uses filterpy's steady-state
     predict/update with that fixed gain: the same estimate, a fifth of the
-    cost, for the rig's participant.
+    cost, for the rig's participant. :meth:`step1` is that step for the one
+    person at a rig's handle in scalar floats (numpy on one column costs
+    about 70 us per sample, two people at 1 kHz a third of the rig's cycle).
     """
 
     def __init__(self, p: WristParams, n: int, sigma_v: float, rng: np.random.Generator,
@@ -79,6 +81,9 @@ class Tracker:
             kf.P = (np.eye(2) - kf.K @ self._h) @ kf.P  # the stationary posterior, for estimate_sd
         self.steady_state = steady_state
         self.kf = kf
+        self._scalar = None  # step1's constants, made at its first call
+        self._noise_blk: list[float] = []
+        self._noise_i = 0
         self.k_w = np.full(n, p.k_w_start)
         self._rate = np.zeros(n)
         self._u = np.zeros((1, n))
@@ -117,6 +122,70 @@ class Tracker:
         torque = self.tau_ra + self.tau_ca
         self._u = (torque + tau_vc)[None, :]
         return torque
+
+    def step1(self, theta_w: float, theta_t: float, tau_vc: float, gap: float) -> float:
+        """:meth:`step` for one person (steady_state, n = 1) in scalar floats; the torque (N m).
+
+        The same equations in the same order, so the same estimate to rounding
+        (tests/test_wrist_model.py); the state (``kf.x``, ``k_w``, ``e_hat``,
+        ``tau_ra``, ``tau_ca``) is kept in the same arrays for the ground truth.
+        The noise is drawn 512 samples at a time: the same stream as one (2, 1)
+        block per sample.
+        """
+        c = self._scalar
+        if c is None:
+            c = self._scalar = self._scalar_constants()
+        (f00, f01, f10, f11, b0, b1, k00, k01, k10, k11, sd0, sd1, g0, g1, two_obs, ts, k_w_min,
+         beta_sd, alpha_err, int_gain, alpha_meta) = c
+        x = self.kf.x
+        x0, x1 = float(x[0, 0]), float(x[1, 0])
+        k_w = float(self.k_w[0])
+        if self._first:
+            self._first = False
+        else:
+            u = self._u1
+            x0, x1 = f00 * x0 + f01 * x1 + b0 * u, f10 * x0 + f11 * x1 + b1 * u  # x = F x + B u
+            k_w = k_w + self._rate1 * ts
+            if k_w < k_w_min:
+                k_w = k_w_min
+        i = self._noise_i
+        blk = self._noise_blk
+        if i + 2 > len(blk):
+            blk = self._noise_blk = self.rng.standard_normal(1024).tolist()
+            i = 0
+        self._noise_i = i + 2
+        e = theta_w - theta_t
+        y0 = (e + sd0 * blk[i]) - x0  # y = z - H x
+        if two_obs:
+            y1 = (e + sd1 * blk[i + 1]) - x0
+            x0, x1 = x0 + (k00 * y0 + k01 * y1), x1 + (k10 * y0 + k11 * y1)  # x = x + K y
+        else:
+            x0, x1 = x0 + k00 * y0, x1 + k10 * y0
+        e_hat = -x0
+        tau_ra = -(g0 * x0 + g1 * x1)
+        tau_ca = k_w * e_hat
+        excess = abs(e_hat) - beta_sd
+        self._rate1 = ((alpha_err * excess if excess >= 0.0 else 0.0) + int_gain * abs(gap)) - alpha_meta
+        torque = tau_ra + tau_ca
+        self._u1 = torque + tau_vc
+        x[0, 0], x[1, 0] = x0, x1
+        self.k_w[0], self.e_hat[0], self.tau_ra[0], self.tau_ca[0] = k_w, e_hat, tau_ra, tau_ca
+        return torque
+
+    def _scalar_constants(self) -> tuple:
+        if not (self.steady_state and self.n == 1):
+            raise ValueError("step1 is the one-person steady-state step: make the Tracker with n = 1, "
+                             "steady_state=True")
+        p, kf = self.p, self.kf
+        f, b, k, g = kf.F.tolist(), kf.B[:, 0].tolist(), kf.K.tolist(), self.gain[0].tolist()
+        two_obs = self._h.shape[0] == 2
+        sd = self._sd[:, 0].tolist() + [0.0]
+        int_gain = {"1": 0.0, "2a": p.alpha_int_2a, "2b": -p.alpha_int_2b,
+                    "3": -p.alpha_int_3 * self.sigma_v + p.beta_int_3}[p.interaction]  # eq. 5.31-5.34
+        self._rate1, self._u1 = float(self._rate[0]), float(self._u[0, 0])
+        return (f[0][0], f[0][1], f[1][0], f[1][1], b[0], b[1], k[0][0], k[0][1] if two_obs else 0.0,
+                k[1][0], k[1][1] if two_obs else 0.0, sd[0], sd[1], g[0], g[1], two_obs, p.ts, p.k_w_min,
+                p.beta_err * self.sigma_e, p.alpha_err, int_gain, p.alpha_meta)
 
     @property
     def estimate_sd(self) -> float:
