@@ -128,7 +128,9 @@ class Cia401IoModule(CanopenNode):
             self._pending = False
             self._din, self._ain = self._rx_din, self._rx_ain
         if self._hb_timeout and not self._hb_lost:
-            self._check_silence()
+            silent = self.port.now() - self._hb.last_time  # _check_silence()'s test, inlined: every cycle
+            if silent > self._hb_timeout or silent < 0.0:
+                self._check_silence()
 
     def stop_watching(self) -> None:
         """A clean exit: the module stops watching the controller (0x1016:1 = 0)."""

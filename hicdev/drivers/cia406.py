@@ -133,7 +133,9 @@ class Cia406Encoder(CanopenNode):
                     self._emit("alarm", f"encoder alarm 0x{new:04X} ({alarm_text(new)}): the angle is not "
                                         "trustworthy", disable_now=True, alarms=self._alarms)
         if self._hb_timeout and not self._hb_lost:
-            self._check_silence()
+            silent = self.port.now() - self._hb.last_time  # _check_silence()'s test, inlined: every cycle
+            if silent > self._hb_timeout or silent < 0.0:
+                self._check_silence()
 
     @property
     def angle(self) -> float:

@@ -17,6 +17,7 @@ import numpy as np
 
 GRAY = np.array([0b00, 0b01, 0b11, 0b10], dtype=np.uint8)  # A = bit 1, B = bit 0; index = count mod 4
 _STEP_OF_STATE = np.array([0, 1, 3, 2], dtype=np.int8)      # state -> its place in the Gray sequence
+_GRAY = tuple(int(g) for g in GRAY)  # the same, for scalar lookups on the per-cycle path
 
 
 class QuadratureEncoder:
@@ -42,7 +43,7 @@ class QuadratureEncoder:
         return math.floor(angle * self._scale)
 
     def state(self, angle: float) -> int:
-        return int(GRAY[self.count(angle) & 3])
+        return _GRAY[self.count(angle) & 3]
 
     def inject_glitch(self) -> None:
         """The next sample shows both lines inverted (noise on the cable)."""
@@ -72,9 +73,9 @@ class QuadratureEncoder:
         the difference of the end counts, with no sample drawn.
         """
         c0, c1 = self.count(angle0), self.count(angle1)
-        if (not self._glitch and previous == GRAY[c0 & 3]
+        if (not self._glitch and previous == _GRAY[c0 & 3]
                 and abs(angle1 - angle0) * self._scale <= max(1, round(dt * self.sample_rate))):
-            return c1 - c0, 0, int(GRAY[c1 & 3])
+            return c1 - c0, 0, _GRAY[c1 & 3]
         return decode_x4(previous, self.sample(angle0, angle1, dt))
 
 

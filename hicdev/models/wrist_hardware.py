@@ -51,6 +51,8 @@ class BrushAmplifier:
         self.enabled = False      # enable line
         self.fault = False        # fault line (latched until power cycle or reset)
         self.foldback = False
+        self._alpha_key = (math.nan, math.nan)  # (dt, bandwidth) of the cached alpha
+        self._alpha = 0.0
 
     def inject_fault(self) -> None:
         """An amplifier fault (short circuit, over-temperature): output off, fault line high."""
@@ -67,8 +69,10 @@ class BrushAmplifier:
             target = max(-FULL_SCALE_V, min(FULL_SCALE_V, command_v)) / FULL_SCALE_V * self.peak_current
             limit = self.continuous_current if self.foldback else self.peak_current
             target = max(-limit, min(limit, target))
-            alpha = 1.0 - math.exp(-2.0 * math.pi * self.bandwidth_hz * dt)
-            self.current += alpha * (target - self.current)
+            if (dt, self.bandwidth_hz) != self._alpha_key:  # the same every cycle: exp() once
+                self._alpha_key = (dt, self.bandwidth_hz)
+                self._alpha = 1.0 - math.exp(-2.0 * math.pi * self.bandwidth_hz * dt)
+            self.current += self._alpha * (target - self.current)
         excess = self.current * self.current - self.continuous_current ** 2
         self.i2t = max(0.0, self.i2t + excess * dt)
         if self.i2t >= self._budget:
@@ -87,9 +91,21 @@ class TorqueSensor:
         self.capacity = float(capacity)
         self.noise = float(noise)
         self._rng = np.random.default_rng(seed)
+        self._normals: list[float] = []  # standard normal draws, 1024 at a time (one numpy call, not one per sample)
+        self._normal_i = 0
+
+    def _normal(self) -> float:
+        """The next standard normal draw: the same stream as one ``rng.normal`` call per sample."""
+        i = self._normal_i
+        if i >= len(self._normals):
+            self._normals = self._rng.standard_normal(1024).tolist()
+            i = 0
+        self._normal_i = i + 1
+        return self._normals[i]
 
     def volts(self, torque: float) -> float:
-        measured = torque + (self._rng.normal(0.0, self.noise) if self.noise else 0.0)
+        # 0.0 + noise * z is what rng.normal(0.0, noise) returns, to the bit
+        measured = torque + (0.0 + self.noise * self._normal() if self.noise else 0.0)
         measured = max(-self.capacity, min(self.capacity, measured))
         return measured / self.capacity * FULL_SCALE_V
 
