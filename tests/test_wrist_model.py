@@ -259,5 +259,8 @@ def test_scalar_step1_gives_the_steady_state_filters_torques(interaction, partne
         assert getattr(fast, name) == pytest.approx(getattr(ref, name), rel=1e-9, abs=1e-12), name
     assert fast.kf.x == pytest.approx(ref.kf.x, rel=1e-9, abs=1e-12)
     assert np.abs(fast.k_w - p.k_w_start).max() > 1.0 or interaction == "2b"  # the run modulated k_w
+    a_fcr, a_ecrl = ref.activations()  # eq. 5.37-5.38 in floats, as the numpy functions give them
+    assert fast.activations1() == pytest.approx((a_fcr[0], a_ecrl[0], wrist.reciprocal_activation(a_fcr, a_ecrl)[0],
+                                                 wrist.coactivation(a_fcr, a_ecrl)[0]), rel=1e-9, abs=1e-12)
     with pytest.raises(ValueError, match="step1 is the one-person steady-state step"):
         Tracker(p, 1, 0.04, np.random.default_rng(9)).step1(0.0, 0.0, 0.0, 0.0)

@@ -33,7 +33,6 @@ import math
 
 import numpy as np
 
-from hicdev.models import wrist
 from hicdev.models.wrist import WristParams
 from hicdev.models.wrist_fit import load_scenarios
 from hicdev.models.wrist_tracker import Tracker
@@ -168,7 +167,7 @@ class WristParticipant:
         tr = self._tracker
         if tr is None:
             return {"t": self.t, "trial": False, "torque": 0.0, "cue": self.cue}
-        a_fcr, a_ecrl = tr.activations()
+        a_fcr, a_ecrl, a_ra, a_ca = tr.activations1()  # floats: numpy on one value costs microseconds
         return {
             "t": self.t, "trial": True, "trial_index": self._trials - 1, "cue": self.cue,
             "interaction": self.p.interaction, "coupled": tr.coupled,
@@ -178,9 +177,7 @@ class WristParticipant:
             "e_hat_sd": tr.sigma_e,                 # eq. 5.29 / 5.30, used by eq. 5.28
             "estimate_sd": tr.estimate_sd,          # the filter's sqrt(P_11)
             "tau_ra": float(tr.tau_ra[0]), "tau_ca": float(tr.tau_ca[0]), "torque": self._torque,
-            "a_fcr": float(a_fcr[0]), "a_ecrl": float(a_ecrl[0]),
-            "a_ra": float(wrist.reciprocal_activation(a_fcr, a_ecrl)[0]),
-            "a_ca": float(wrist.coactivation(a_fcr, a_ecrl)[0]),
+            "a_fcr": a_fcr, "a_ecrl": a_ecrl, "a_ra": a_ra, "a_ca": a_ca,
             "sigma_v": tr.sigma_v, "sigma_h": tr.sigma_h,
         }
 

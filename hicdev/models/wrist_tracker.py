@@ -23,6 +23,8 @@ person could not know. This is the only place that does so.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
@@ -190,7 +192,16 @@ class Tracker:
     @property
     def estimate_sd(self) -> float:
         """SD of the filter's estimate of chi_1 after the last update (sqrt P_11)."""
-        return float(np.sqrt(self.kf.P[0, 0]))
+        return math.sqrt(self.kf.P[0, 0])  # math: numpy on one value costs microseconds
+
+    def activations1(self) -> tuple[float, float, float, float]:
+        """(a_FCR, a_ECRL, a_RA, a_CA) of the one person (n = 1) in floats: :meth:`activations` and
+        eq. 5.37-5.38 as :func:`~hicdev.models.wrist.muscle_activations`, without numpy on scalars."""
+        tau_net = float(self.tau_ra[0]) + float(self.tau_ca[0])
+        a_ca = float(self.k_w[0]) * self.p.coactivation_per_stiffness
+        a_fcr = (tau_net if tau_net > 0.0 else 0.0) + a_ca
+        a_ecrl = (tau_net if tau_net < 0.0 else 0.0) - a_ca
+        return a_fcr, a_ecrl, a_fcr + a_ecrl, min(abs(a_fcr), abs(a_ecrl))
 
     def activations(self) -> tuple[np.ndarray, np.ndarray]:
         """(a_FCR, a_ECRL) behind the last torque: the net muscle torque tau_RA + tau_CA and k_w."""
