@@ -4,7 +4,9 @@
 here). The frames our own code builds are standard 11-bit data frames of at
 most 8 bytes whose IDs and lengths are checked where they are defined, so
 :func:`data_frame` fills the same slots without the checks (about 0.3 us).
-The result is an ordinary ``can.Message``.
+The result is an ordinary ``can.Message`` whose ``data`` is ``bytes`` rather than
+a ``bytearray``: a frame on the wire does not change, and the recorder's taps and the
+emulated nodes' ``bytes(msg.data)`` then copy nothing.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ def data_frame(arb_id: int, data: bytes | bytearray = b"") -> can.Message:
     m.is_error_frame = False
     m.channel = None
     m.dlc = len(data)
-    m.data = bytearray(data)
+    m.data = data if type(data) is bytes else bytes(data)  # immutable: taps and nodes need no copy
     m.is_fd = False
     m.is_rx = True
     m.bitrate_switch = False
