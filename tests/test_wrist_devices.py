@@ -26,7 +26,8 @@ from hicdev.drivers.wrist_actuator import AmplifierActuator
 from hicdev.emulators import cia401 as io_emulator
 from hicdev.emulators.wrist_handle import WristHandleSim
 from hicdev.models.quadrature import GRAY, QuadratureEncoder, decode_x4
-from hicdev.models.wrist_hardware import (PEAK_CURRENT, SENSOR_CAPACITY, TORQUE_CONSTANT, BrushAmplifier)
+from hicdev.models.wrist_hardware import (FULL_SCALE_V, PEAK_CURRENT, SENSOR_CAPACITY, TORQUE_CONSTANT,
+                                         BrushAmplifier, TorqueSensor)
 
 IO, ENC, MASTER = 21, 22, 1
 COUNT = 2 * math.pi / 20000  # rad per count
@@ -145,6 +146,28 @@ def test_amplifier_folds_back_to_continuous_current_after_its_i2t_budget():
     assert amp.foldback and amp.current == pytest.approx(10.0, abs=0.01)
     amp.enabled = False
     assert amp.step(0.001, 10.0) == 0.0
+
+
+def test_amplifier_current_loop_follows_its_bandwidth_when_it_changes():
+    # the loop's alpha is computed once per (dt, bandwidth): a new bandwidth or period takes effect at once
+    amp = BrushAmplifier(bandwidth_hz=2000.0)
+    amp.enabled = True
+    assert amp.step(0.001, 5.0) == pytest.approx(10.0 * (1.0 - math.exp(-2.0 * math.pi * 2.0)))
+    amp.current, amp.bandwidth_hz = 0.0, 100.0
+    assert amp.step(0.001, 5.0) == pytest.approx(10.0 * (1.0 - math.exp(-2.0 * math.pi * 0.1)))
+    amp.current = 0.0
+    assert amp.step(0.0005, 5.0) == pytest.approx(10.0 * (1.0 - math.exp(-2.0 * math.pi * 0.05)))
+
+
+def test_torque_sensor_noise_is_one_normal_draw_per_sample_of_its_seeded_generator():
+    # drawn 1024 at a time: the same numbers, to the bit, as one rng.normal(0, noise) per sample
+    sensor, rng = TorqueSensor(noise=0.01, seed=4), np.random.default_rng(4)
+    got = [sensor.volts(1.0) for _ in range(3000)]
+    want = [max(-SENSOR_CAPACITY, min(SENSOR_CAPACITY, 1.0 + rng.normal(0.0, 0.01))) / SENSOR_CAPACITY * FULL_SCALE_V
+            for _ in range(3000)]
+    assert got == want
+    sensor.noise = 0.0  # noise off: no draw, the exact torque
+    assert sensor.volts(2.0) == 2.0 / SENSOR_CAPACITY * FULL_SCALE_V
 
 
 # --------------------------------------------------------------------------- encoder, CiA 406

@@ -66,15 +66,18 @@ class BrushAmplifier:
         if not self.enabled or self.fault:
             self.current = 0.0  # output stage off
         else:
-            target = max(-FULL_SCALE_V, min(FULL_SCALE_V, command_v)) / FULL_SCALE_V * self.peak_current
+            # clamps as comparisons (max/min calls cost more than the rest of the step); the same values
+            v = FULL_SCALE_V if command_v > FULL_SCALE_V else -FULL_SCALE_V if command_v < -FULL_SCALE_V else command_v
+            target = v / FULL_SCALE_V * self.peak_current
             limit = self.continuous_current if self.foldback else self.peak_current
-            target = max(-limit, min(limit, target))
+            target = limit if target > limit else -limit if target < -limit else target
             if (dt, self.bandwidth_hz) != self._alpha_key:  # the same every cycle: exp() once
                 self._alpha_key = (dt, self.bandwidth_hz)
                 self._alpha = 1.0 - math.exp(-2.0 * math.pi * self.bandwidth_hz * dt)
             self.current += self._alpha * (target - self.current)
         excess = self.current * self.current - self.continuous_current ** 2
-        self.i2t = max(0.0, self.i2t + excess * dt)
+        i2t = self.i2t + excess * dt
+        self.i2t = i2t if i2t > 0.0 else 0.0
         if self.i2t >= self._budget:
             self.foldback = True
         elif self.i2t == 0.0:
