@@ -39,6 +39,7 @@ import math
 
 import numpy as np
 
+from hicdev.models import wrist
 from hicdev.models.wrist import WristParams
 from hicdev.models.wrist_fit import load_scenarios
 from hicdev.models.wrist_tracker import Tracker
