@@ -31,6 +31,7 @@ import sys
 from typing import Any
 
 from hicdev.devices import DeviceError
+from hicdev.emulators.node import serve_together
 from hicdev.wire.pair import PairBus, PeerGone, socket_pair
 from hicdev.wire.participant_link import InstructionListener, ParticipantLink
 
@@ -308,9 +309,9 @@ def _child(can_fd: int, link_fd: int, sensor_fd: int | None = None) -> int:
     bus.send_control(("ready", {"pid": os.getpid(), "participant": type(p).__name__}))
     if own_bus:
         _serve_control(emu, bus)
+        error = emu.host.error
     else:
-        emu.host.serve_forever()  # until "close", or end-of-file: the controller is gone
-    error = emu.host.error
+        error = _serve(emu)  # until "close", or end-of-file: the controller is gone
     if error is not None and not isinstance(error, PeerGone):
         try:
             bus.send_control(("error", f"{type(error).__name__}: {error}"))
@@ -319,6 +320,24 @@ def _child(can_fd: int, link_fd: int, sensor_fd: int | None = None) -> int:
     listener.close()
     emu.close()
     return 0
+
+
+def _serve(emu) -> BaseException | None:
+    """Serve the rig's channels on this thread: the drives' pair, and the JR3's pair if it has one.
+
+    One thread for both, by ``select`` (hicdev.emulators.node.serve_together):
+    two threads handed the GIL to each other for every SYNC and did not keep
+    up at 2 kHz. A channel behind a fault plan (not a plain pair) gets its own
+    thread as before.
+    """
+    hosts = [h for h in (emu.host, emu.sensor_host) if h is not None]
+    if all(isinstance(h.bus, PairBus) for h in hosts):
+        failed = serve_together(hosts, emu.host._stop)
+        return None if failed is None else failed.error
+    if emu.sensor_host is not None:
+        emu.sensor_host.start()
+    emu.host.serve_forever()
+    return emu.host.error
 
 
 def _serve_control(emu, bus: PairBus) -> None:
@@ -339,6 +358,7 @@ if __name__ == "__main__":
     # lowest priority (above every ordinary process, below a controller run with --fifo; the kernel's
     # RT throttling keeps 5 % of each core for the rest), else a better nice value, else as is. A
     # starved emulator answers a burst of SYNCs at once, and a driver then sees a false speed.
+    # Without root: a short fair slice (hicdev/scheduling.py), so a SYNC wakes it at once.
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
     except (AttributeError, OSError):
@@ -346,4 +366,7 @@ if __name__ == "__main__":
             os.nice(-5)
         except OSError:
             pass
+        from hicdev.scheduling import short_slice
+
+        short_slice()
     sys.exit(_child(*map(int, sys.argv[1:4])))

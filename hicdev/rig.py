@@ -36,7 +36,8 @@ class EmulatedRig:
     ``self.listener`` is then that listener, else None. ``bus``: serve on this
     bus, already open (the emulator process's end of its socket pair), instead
     of opening ``bus_url``; ``sensor_bus`` likewise for the JR3's own channel
-    (``jr3.bus``), whose host then runs on a thread of its own.
+    (``jr3.bus``). ``start_thread=False``: no host thread is started; the
+    caller serves ``host`` and ``sensor_host`` (the emulator process does, on one thread).
     """
 
     def __init__(self, config: RigConfig, bus_url: str | None = None, lockstep: bool = False,
@@ -79,7 +80,7 @@ class EmulatedRig:
                 self.sensor_host = LockstepHost(sbus, self.sim.sensor_channel)
             else:
                 self.sensor_host = ThreadedHost(sbus, self.sim.sensor_channel, lockstep=lockstep)
-                if start_thread or sensor_bus is not None:
+                if start_thread:
                     self.sensor_host.start()
         self.sim.power_on()
 

@@ -26,6 +26,9 @@ from hicdev.controllers.safety import SafetySupervisor
 from hicdev.rig import LinearAxesRig
 
 
+RT_SEND_INTERVAL = 0.01  # s of data between hand-overs to the recorder process in real time
+
+
 class OutputExists(ConfigError):
     """``--out`` names a file that exists and overwriting was not asked for."""
 
@@ -113,8 +116,10 @@ class Session:
             self._partial = partial_path(self.out)
             try:
                 if background_recorder:
+                    # Real time: hand the recorder its data every 10 ms, not one 50 ms batch in one cycle.
                     self.recorder = BackgroundRecorder(str(self._partial), metadata=metadata,
-                                                       wait_when_behind=lockstep)
+                                                       wait_when_behind=lockstep,
+                                                       send_interval=None if lockstep else RT_SEND_INTERVAL)
                 else:
                     self.recorder = Recorder(str(self._partial), metadata=metadata)
             except BaseException:
@@ -128,7 +133,9 @@ class Session:
         if publishers:  # the recorder's calls go through the tee; the recorder still taps its frames itself
             from hicdev.live import LiveTee
 
-            self.recorder = self.live = LiveTee(self.recorder, publishers)
+            # The tee follows the recorder's lists across one hand-over between its collections.
+            every = min(0.02, getattr(self.recorder, "send_interval", 0.02))
+            self.recorder = self.live = LiveTee(self.recorder, publishers, interval=every)
             frame_taps.append(self.live.frame)
         try:
             # An emulated rig's emulators: in a child process in real time, so that their

@@ -18,7 +18,7 @@ import can
 import pytest
 
 from hicdev.config import load_rig
-from hicdev.emulator_process import EmulatorProcess, EmulatorProcessError
+from hicdev.emulator_process import EmulatorProcess, EmulatorProcessError, Remote
 from hicdev.models.hand import PassiveHand
 from hicdev.session import Session, run_admittance
 from hicdev.wire.pair import PairBus, PeerGone, socket_pair
@@ -166,3 +166,24 @@ def test_on_a_bus_between_processes_the_child_serves_on_that_bus(tmp_path):
         assert {0x080, 0x185, 0x186, 0x601, 0x681} <= seen  # the controller's SYNC and the emulators' answers
     finally:
         stop(server, signal.SIGTERM)
+
+
+def test_the_child_serves_the_jr3_channel_and_the_drives_on_one_thread():
+    """A rig with the JR3 on a CAN channel of its own (jr3.bus): both pairs served by one thread of the child
+    (hicdev.emulators.node.serve_together); in lockstep every cycle gets all its answers on both channels."""
+    cfg = load_rig(ROOT / "rigs" / "linear-axes-2khz.toml")
+    with Session(cfg, lockstep=True, seed=1, emulator_process=True) as sess:
+        sess.bring_up()
+        child = sess.rig.emulator
+        for host in ("host", "sensor_host"):  # neither host has a thread of its own: the main thread serves both
+            assert Remote(child, (host, "_thread", "is_alive"))() is False
+        app = sess.admittance_app()
+        app.start()
+        frames = []
+        sess.rig.jr3_port.taps.append(lambda t, arb, data, rx: frames.append(arb) if rx else None)
+        stats = sess.make_loop(app).run(0.1)
+        assert stats.cycles == 200 and stats.late_answers == 0
+        assert sess.safety.stop is None
+        ids = sess.rig.force.id_map
+        jr3 = {ids.forces + cfg.jr3.node_id, ids.moments + cfg.jr3.node_id}
+        assert sum(a in jr3 for a in frames) >= 2 * 200  # the JR3 answered every SYNC on its own channel

@@ -25,6 +25,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hicdev.devices import Axis
+from hicdev.scheduling import short_slice
 
 
 
@@ -80,6 +81,7 @@ class RealTimeClock:
         self.overruns = 0
         self.t0 = 0.0
         self.t_first = self.t_last = 0.0
+        self.scheduling = ""  # what start() obtained: "fifo N", "fair, 0.1 ms slice" or "fair"
 
     def start(self, k: int = 0) -> None:
         """Cycle ``k`` (a loop that runs again goes on counting) is due one period from now."""
@@ -96,6 +98,12 @@ class RealTimeClock:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
             except (PermissionError, OSError):
                 self.fifo_priority = 0
+        # Without FIFO: a short fair slice, so that a wake-up for the deadline preempts whatever
+        # runs on the core at once instead of after its slice (hicdev/scheduling.py).
+        if self.fifo_priority:
+            self.scheduling = f"fifo {self.fifo_priority}"
+        else:
+            self.scheduling = "fair, 0.1 ms slice" if short_slice() else "fair"
         self.t0 = time.perf_counter() + self.period - k * self.period
 
     def wait(self, k: int) -> float:
@@ -145,6 +153,7 @@ class RealTimeClock:
             "max_error_us": self.max_error * 1e6,
             "overruns": self.overruns,
             "achieved_rate_hz": (self.n - 1) / span if span > 0 else 0.0,
+            "scheduling": self.scheduling,
         }
 
 

@@ -14,6 +14,7 @@ Both call the same node methods, so the bytes on the wire are the same.
 
 from __future__ import annotations
 
+import select
 import threading
 import time
 from typing import Callable, Protocol
@@ -151,23 +152,40 @@ class ThreadedHost(_Host):
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="hicdev-emulator", daemon=True)
         self.error: BaseException | None = None
+        self._t0: float | None = None  # the timers' origin: when serving began
+        self.last_tick = 0.0
 
     def start(self) -> "ThreadedHost":
         self._thread.start()
         return self
 
     def _run(self) -> None:
-        t0 = time.monotonic()
         try:
             while not self._stop.is_set():
                 msg = self.bus.recv(self.tick_period)
                 if msg is not None:
                     self._handle(msg)
-                now = self.sim.time() if self.lockstep else time.monotonic() - t0
-                for node in self.sim.nodes:
-                    node.tick(now)
+                self.tick()
         except Exception as exc:  # reported to whoever watches the host (``error``), not as a traceback
             self.error = exc
+
+    def tick(self) -> None:
+        """Run the nodes' timers (heartbeats, watchdogs) at the host's time."""
+        if self._t0 is None:
+            self._t0 = time.monotonic()
+        now = self.sim.time() if self.lockstep else time.monotonic() - self._t0
+        self.last_tick = time.monotonic()
+        for node in self.sim.nodes:
+            node.tick(now)
+
+    def drain(self) -> None:
+        """Handle every frame that has arrived, without waiting, then tick once."""
+        recv, handle = self.bus.recv, self._handle
+        msg = recv(0.0)
+        while msg is not None:
+            handle(msg)
+            msg = recv(0.0)
+        self.tick()
 
     def close(self, timeout: float = 2.0) -> None:
         self._stop.set()
@@ -229,3 +247,33 @@ class NodeGroup:
         self.t = self.cycles * dt
         for node in self.nodes:
             node.sync_publish()
+
+
+def serve_together(hosts: list[ThreadedHost], stop: threading.Event) -> ThreadedHost | None:
+    """Serve several channels' hosts on the calling thread until ``stop``; the host that failed, if any.
+
+    One ``select`` over their buses (each must have a ``fileno``) instead of a
+    thread per channel: in the emulator process the drives' SYNC and the JR3
+    channel's SYNC then never wait for each other's GIL (at 2 kHz the two
+    threads did not keep up, docs/real-time.md). Each ready bus is drained
+    and its nodes ticked once; a quiet host is ticked every ``tick_period``.
+    """
+    by_fd = {h.bus.fileno(): h for h in hosts}
+    quiet = min(h.tick_period for h in hosts)
+    current = hosts[0]
+    try:
+        for current in hosts:  # anything read before serving began
+            current.drain()
+        while not stop.is_set():
+            ready = select.select(list(by_fd), (), (), quiet)[0]
+            for fd in ready:
+                current = by_fd[fd]
+                current.drain()
+            now = time.monotonic()
+            for current in hosts:
+                if now - current.last_tick >= current.tick_period:
+                    current.tick()
+    except Exception as exc:
+        current.error = exc
+        return current
+    return None

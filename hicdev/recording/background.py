@@ -32,7 +32,7 @@ from typing import Any
 from hicdev.recording.writer import Recorder, SampleBuffer, _check_metadata, encode_event
 
 
-MAX_BACKLOG = 40  # batches waiting for the child (40 x 50 ms = 2 s of data) before it is an error
+MAX_BACKLOG_S = 2.0  # s of data in batches waiting for the child before it is an error
 STALL_TIMEOUT = 30.0  # s without the child taking a batch while the loop waits for it (lockstep)
 
 
@@ -71,7 +71,10 @@ def _serve(conn) -> None:
                     ch._ts.extend(ts)
                     ch._rows.extend(rows)
                 rec._events.extend(events)
-                rec.flush(t)
+                if t is None:  # the parent's flush(): all of it now
+                    rec.flush()
+                else:  # a chunk per flush_interval of data time, however often batches come
+                    rec.tick(t)
             elif op == "channel":
                 _, topic, fields, description, digits = msg
                 try:
@@ -106,12 +109,16 @@ class BackgroundRecorder:
 
     def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
                  flush_interval: float = 0.05, deterministic: bool = True, compression: str = "zstd",
-                 digits: int = 12, wait_when_behind: bool = False):
+                 digits: int = 12, wait_when_behind: bool = False, send_interval: float | None = None):
         self.path = Path(path)
         # Lockstep runs in simulated time: the loop may wait for the child (a busy
         # machine starves the niced recorder) instead of failing; in real time never.
         self.wait_when_behind = wait_when_behind
         self.flush_interval = float(flush_interval)
+        # How often (data time) the loop hands its lists to the child; the child still writes one
+        # chunk per flush_interval. Pickling 50 ms of a 1 kHz rig took 300-600 us of one cycle
+        # (bench/bench_cycle_phases.py); real-time sessions send every 10 ms to spread it.
+        self.send_interval = self.flush_interval if send_interval is None else float(send_interval)
         self.child_cpu_s = 0.0
         kwargs = dict(metadata=metadata, flush_interval=flush_interval, deterministic=deterministic,
                       compression=compression, digits=digits)
@@ -192,7 +199,7 @@ class BackgroundRecorder:
         self._send(("metadata", name, dict(values)))
 
     def tick(self, t: float) -> None:
-        if t - self._last_flush >= self.flush_interval:
+        if t - self._last_flush >= self.send_interval:
             self.flush(t)
 
     def flush(self, t: float | None = None) -> None:
@@ -215,18 +222,19 @@ class BackgroundRecorder:
         """Hand queued batches to the child without ever blocking the control loop.
 
         A child that falls behind (a stalled disk, say) fills the socket; the
-        batches then wait here, and a backlog of ``MAX_BACKLOG`` of them
+        batches then wait here, and a backlog of ``MAX_BACKLOG_S`` of data in them
         (seconds of data) is an error rather than a frozen control loop.
         """
         while self._backlog:
             if not block and not select.select((), (self._conn.fileno(),), (), 0)[1]:
                 break
             self._send(self._backlog.popleft())
-        if len(self._backlog) > MAX_BACKLOG and self.wait_when_behind:
-            self._wait_for_child(MAX_BACKLOG // 2)
-        if len(self._backlog) > MAX_BACKLOG:
+        most = max(2, round(MAX_BACKLOG_S / self.send_interval))
+        if len(self._backlog) > most and self.wait_when_behind:
+            self._wait_for_child(most // 2)
+        if len(self._backlog) > most:
             raise RecordingError(f"recording {self.path}: the recorder process has not taken "
-                                 f"{len(self._backlog)} batches ({len(self._backlog) * self.flush_interval:.1f} s of "
+                                 f"{len(self._backlog)} batches ({len(self._backlog) * self.send_interval:.1f} s of "
                                  "data); is the disk stalled?")
 
     def _wait_for_child(self, keep: int) -> None:

@@ -131,6 +131,10 @@ class PairBus(can.BusABC):
                            data=data[:dlc] if not aid & _RTR else None, check=False)
 
     # -- python-can ------------------------------------------------------
+    def fileno(self) -> int:
+        """The receiving socket, for ``select`` (the emulator process serves two pairs on one thread)."""
+        return self._sock.fileno()
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         aid = msg.arbitration_id
         if msg.is_extended_id:
