@@ -215,10 +215,15 @@ class BackgroundRecorder:
         self.frame_append = self._frames.append
         events, self._events = self._events, []
         self._backlog.append(("batch", t, frames, batches, events))
-        self._drain(block=t is None)
-        self._check_child()
+        # One select for both questions (each system call costs tens of us in a cycle here): has the
+        # child said something (its error), and is there room for a batch.
+        fd = self._conn.fileno()
+        said, room, _ = select.select((fd,), (fd,), (), 0)
+        if said or self._failure is not None:
+            self._check_child()
+        self._drain(block=t is None, room=bool(room))
 
-    def _drain(self, block: bool) -> None:
+    def _drain(self, block: bool, room: bool = False) -> None:
         """Hand queued batches to the child without ever blocking the control loop.
 
         A child that falls behind (a stalled disk, say) fills the socket; the
@@ -226,8 +231,9 @@ class BackgroundRecorder:
         (seconds of data) is an error rather than a frozen control loop.
         """
         while self._backlog:
-            if not block and not select.select((), (self._conn.fileno(),), (), 0)[1]:
+            if not (block or room or select.select((), (self._conn.fileno(),), (), 0)[1]):
                 break
+            room = False  # known for the first batch only
             self._send(self._backlog.popleft())
         most = max(2, round(MAX_BACKLOG_S / self.send_interval))
         if len(self._backlog) > most and self.wait_when_behind:
