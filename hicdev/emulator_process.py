@@ -114,7 +114,8 @@ class EmulatorProcess:
         link_ours, link_theirs = socket.socketpair()
         fds = [can_theirs.fileno(), link_theirs.fileno()]
         # The JR3 on a CAN channel of its own (jr3.bus): a second pair is that channel.
-        sensor = socket_pair() if config.jr3.bus is not None and not own_bus else None
+        jr3 = getattr(config, "jr3", None)  # the wrist rig has none
+        sensor = socket_pair() if jr3 is not None and jr3.bus is not None and not own_bus else None
         if sensor is not None:
             fds.append(sensor[1].fileno())
         self._proc = subprocess.Popen([sys.executable, "-m", "hicdev.emulator_process", *map(str, fds)],
@@ -129,6 +130,7 @@ class EmulatorProcess:
             self.sensor_bus = PairBus(sensor[0], "emulator process (JR3 channel)")
         self.participant: ParticipantLink | None = None
         self.ground_truth = None  # no consistent fork of a simulation in another process
+        self.in_step = False  # its state never belongs to the controller's cycle (hicdev.coupling_session.truth_of)
         self.error: str | None = None  # what the child reported after start, if anything
         self.child_cpu_s = 0.0
         self.closed = False
@@ -140,8 +142,11 @@ class EmulatorProcess:
                                            f"emulator process ({exc}); run its emulators here "
                                            "(emulator_process=False)") from None
             self.info: dict = self._request(pickle.loads(start), start_timeout)[1]
-            self.participant = ParticipantLink("emulator process", link_ours)
-            self.participant.hello(config.emulator.seed)
+            if self.info["participant"] is None:  # a rig whose participants take no instructions (the wrist rig)
+                link_ours.close()
+            else:
+                self.participant = ParticipantLink("emulator process", link_ours)
+                self.participant.hello(config.emulator.seed)
         except BaseException:
             link_ours.close()
             self.close()
@@ -284,8 +289,6 @@ def _freeze(sim) -> None:
 
 
 def _child(can_fd: int, link_fd: int, sensor_fd: int | None = None) -> int:
-    from hicdev.rig import EmulatedRig
-
     bus = PairBus(socket.socket(fileno=can_fd), "controller")
     sensor_bus = None if sensor_fd is None else PairBus(socket.socket(fileno=sensor_fd), "controller (JR3 channel)")
     link = socket.socket(fileno=link_fd)
@@ -294,19 +297,19 @@ def _child(can_fd: int, link_fd: int, sensor_fd: int | None = None) -> int:
     except (PeerGone, ValueError):
         return 0
     try:
-        if own_bus:
-            emu = EmulatedRig(config, lockstep=lockstep, participant=participant)
-        else:
-            emu = EmulatedRig(config, bus=bus, sensor_bus=sensor_bus, lockstep=lockstep, participant=participant,
-                              start_thread=False)
+        emu = _emulated_rig(config, bus, sensor_bus, lockstep, participant, own_bus)
     except Exception as exc:
         bus.send_control(("error", f"{type(exc).__name__}: {exc}"))
         return 1
-    p = emu.sim.participant
-    listener = InstructionListener.on_socket(link, emu.sim.inbox, getattr(p, "validate", None),
-                                             seed=config.emulator.seed, participant=type(p).__name__)
+    p = getattr(emu.sim, "participant", None)
+    listener = None
+    if p is not None:  # the linear axes' participant takes a protocol's instructions over the link
+        listener = InstructionListener.on_socket(link, emu.sim.inbox, getattr(p, "validate", None),
+                                                 seed=config.emulator.seed, participant=type(p).__name__)
+    else:
+        link.close()
     bus.on_control = _Server(emu, bus)
-    bus.send_control(("ready", {"pid": os.getpid(), "participant": type(p).__name__}))
+    bus.send_control(("ready", {"pid": os.getpid(), "participant": None if p is None else type(p).__name__}))
     if own_bus:
         _serve_control(emu, bus)
         error = emu.host.error
@@ -317,9 +320,27 @@ def _child(can_fd: int, link_fd: int, sensor_fd: int | None = None) -> int:
             bus.send_control(("error", f"{type(error).__name__}: {error}"))
         except Exception:
             pass
-    listener.close()
+    if listener is not None:
+        listener.close()
     emu.close()
     return 0
+
+
+def _emulated_rig(config, bus, sensor_bus, lockstep: bool, participant, own_bus: bool):
+    """The rig file's emulators: the linear axes (EmulatedRig) or the wrist dyad (EmulatedWristDyad)."""
+    from hicdev.config import WristDyadConfig
+
+    if isinstance(config, WristDyadConfig):
+        from hicdev.wrist_rig import EmulatedWristDyad
+
+        return EmulatedWristDyad(config, lockstep=lockstep, participants=participant, start_thread=own_bus,
+                                 bus=None if own_bus else bus)
+    from hicdev.rig import EmulatedRig
+
+    if own_bus:
+        return EmulatedRig(config, lockstep=lockstep, participant=participant)
+    return EmulatedRig(config, bus=bus, sensor_bus=sensor_bus, lockstep=lockstep, participant=participant,
+                       start_thread=False)
 
 
 def _serve(emu) -> BaseException | None:
@@ -330,12 +351,13 @@ def _serve(emu) -> BaseException | None:
     up at 2 kHz. A channel behind a fault plan (not a plain pair) gets its own
     thread as before.
     """
-    hosts = [h for h in (emu.host, emu.sensor_host) if h is not None]
+    sensor_host = getattr(emu, "sensor_host", None)  # the wrist rig has one channel
+    hosts = [h for h in (emu.host, sensor_host) if h is not None]
     if all(isinstance(h.bus, PairBus) for h in hosts):
         failed = serve_together(hosts, emu.host._stop)
         return None if failed is None else failed.error
-    if emu.sensor_host is not None:
-        emu.sensor_host.start()
+    if sensor_host is not None:
+        sensor_host.start()
     emu.host.serve_forever()
     return emu.host.error
 

@@ -32,7 +32,7 @@ class EmulatedWristDyad:
     """The emulators of a wrist-dyad rig file served on a bus: in-process lockstep, or a thread."""
 
     def __init__(self, config: WristDyadConfig, bus_url: str | None = None, lockstep: bool = False,
-                 participants=None, start_thread: bool = True):
+                 participants=None, start_thread: bool = True, bus=None):
         from hicdev.emulators.node import LockstepHost, ThreadedHost
         from hicdev.emulators.wrist_dyad import WristDyadSim
         from hicdev.emulators.wrist_handle import WristHandleSim
@@ -45,8 +45,8 @@ class EmulatedWristDyad:
                                   period=config.period, sensor_noise=emu.sensor_noise, participant=p)
                    for h, s, p in zip(HANDLES, seeds, people)]
         self.sim = WristDyadSim(handles, config.period)
-        hub = lockstep and parse_bus(url).interface in ("virtual", "hicdev-lockstep")
-        bus = open_bus(url, lockstep=hub)
+        hub = bus is None and lockstep and parse_bus(url).interface in ("virtual", "hicdev-lockstep")
+        bus = open_bus(url, lockstep=hub) if bus is None else bus  # given: the emulator process's pair
         self.in_step = hub  # the simulation moves only inside the controller's SYNC: its state is readable
         if hub:
             self.host = LockstepHost(bus, self.sim)
@@ -68,7 +68,7 @@ class WristDyadRig:
     """Drivers of both handles on one port: ``encoders``, ``io`` and ``actuators``, each [h1, h2]."""
 
     def __init__(self, config: WristDyadConfig, lockstep: bool = False, participant=None,
-                 emulate: bool | None = None):
+                 emulate: bool | None = None, emulator_process: bool | None = None):
         self.config = config
         self.lockstep = lockstep
         self.emulate = config.rig.emulated if emulate is None else emulate
@@ -76,11 +76,19 @@ class WristDyadRig:
         self.event_sinks: list = []
         self.emulator: EmulatedWristDyad | None = None
         spec = parse_bus(config.rig.bus)
-        hub = lockstep and self.emulate and spec.interface == "virtual"
-        self.port = CanPort(open_bus(spec, lockstep=hub))
+        # In real time the emulators run in their own process, as the linear axes' do (docs/real-time.md).
+        in_child = self.emulate and (not lockstep if emulator_process is None else emulator_process)
+        if in_child:
+            from hicdev.emulator_process import EmulatorProcess
+
+            self.emulator = EmulatorProcess(config, lockstep=lockstep, participant=participant)
+            self.port = CanPort(self.emulator.bus)
+        else:
+            hub = lockstep and self.emulate and spec.interface == "virtual"
+            self.port = CanPort(open_bus(spec, lockstep=hub))
         rig, hw = config.rig, config.hardware
         try:
-            if self.emulate:
+            if self.emulate and not in_child:
                 self.emulator = EmulatedWristDyad(config, lockstep=lockstep, participants=participant)
             self.encoders, self.io, self.actuators = [], [], []
             for name in HANDLES:
@@ -108,7 +116,7 @@ class WristDyadRig:
     @property
     def participant(self):
         """The emulated participants [h1, h2], or None (real people, or an emulator elsewhere)."""
-        if self.emulator is not None:
+        if isinstance(self.emulator, EmulatedWristDyad):
             return [h.participant for h in self.emulator.handles]
         return None
 

@@ -187,3 +187,24 @@ def test_the_child_serves_the_jr3_channel_and_the_drives_on_one_thread():
         ids = sess.rig.force.id_map
         jr3 = {ids.forces + cfg.jr3.node_id, ids.moments + cfg.jr3.node_id}
         assert sum(a in jr3 for a in frames) >= 2 * 200  # the JR3 answered every SYNC on its own channel
+
+
+def test_a_real_time_coupling_session_runs_the_wrist_rigs_emulators_in_a_child_process_that_ends_with_it(tmp_path):
+    """Issue 10's wrist rig as the linear axes: in real time its emulators (both handles' encoder and I/O
+    nodes, amplifiers, torque sensors, the passive wrists) answer from their own process; lockstep stays here."""
+    from hicdev.config import load_wrist_rig
+    from hicdev.coupling_session import coupling_session, run_coupling
+    from hicdev.emulator_process import EmulatorProcess
+
+    cfg = load_wrist_rig(ROOT / "rigs" / "wrist-dyad.toml")
+    # a loaded machine can stall the controller past the modules' 100 ms watch of its heartbeat: not the point here
+    cfg = cfg.model_copy(update={"rig": cfg.rig.model_copy(update={"master_timeout_ms": 10_000})})
+    pids = []
+    sess = run_coupling(cfg, 0.3, lockstep=False, seed=1, out=tmp_path / "rt.mcap",
+                        on_session=lambda s: pids.append(s.rig.emulator.pid))
+    assert sess.loop.stats.cycles == 300
+    assert sess.safety.stop is None
+    assert pids and pids[0] != os.getpid()
+    assert gone(pids[0], 5 * SLACK)
+    with coupling_session(cfg, lockstep=True, seed=1) as lock:
+        assert not isinstance(lock.rig.emulator, EmulatorProcess)
