@@ -150,10 +150,11 @@ def _run(args) -> dict:
 
 
 def analyse(r: dict) -> None:
-    marks, times, gcs = r["marks"], r["times"], r["gcs"]
+    marks, times = r["marks"], r["times"]
     n = min(len(marks), len(times))
     marks, times = marks[:n], times[:n]
     called, deadline, slept, woke = marks.T
+    gcs = [g for g in r["gcs"] if g[0] >= called[0]]  # not the clock's own collect before the first deadline
     err = (woke - deadline) * 1e6
     # parts of cycle k: woke -> sync -> answers -> read -> app -> end
     edges = np.column_stack([woke, times])
@@ -177,6 +178,12 @@ def analyse(r: dict) -> None:
         gaps = np.diff(r["beats"]) * 1e3
         print(f"controller heartbeat gaps ms: p50 {np.median(gaps):.1f} max {gaps.max():.1f} "
               f"(the drives stop at {r['heartbeat_watch_ms']:.0f})")
+    # The longest stalls: in which part of a cycle (or in the sleep before it) the time went.
+    waits = np.column_stack([(slept - np.maximum(called, deadline - 2e-4)) * 1e6, woke * 0.0 + (woke - slept) * 1e6, dur])
+    names = ("sleep", "spin") + PARTS
+    worst = np.argsort(waits.max(axis=1))[-5:][::-1]
+    print("longest stalls: " + "; ".join(f"cycle {k}: {names[int(np.argmax(waits[k]))]} {waits[k].max() / 1e3:.1f} ms"
+                                         for k in worst))
     thr = np.percentile(err, 99)
     causes = collections.Counter()
     longest = collections.Counter()

@@ -37,6 +37,20 @@ def test_same_bytes_as_the_in_process_recorder(tmp_path):
     assert len(r.frames.t) == 600 and r.events[0]["kind"] == "mark"
 
 
+def test_handing_over_every_10_ms_still_writes_the_same_chunks(tmp_path):
+    """Real time hands the child its data every 10 ms (a 50 ms batch cost one cycle 300-600 us); the
+    child still writes one chunk per flush_interval of data time: the same file as the in-process recorder."""
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    feed(Recorder(a))
+    rec = BackgroundRecorder(b, send_interval=0.01)
+    sent = []
+    inner = rec._send
+    rec._send = lambda msg: (sent.append(msg[0]), inner(msg))
+    feed(rec)
+    assert sent.count("batch") >= 30  # 300 ms of data in 10 ms hand-overs (and the final one)
+    assert a.read_bytes() == b.read_bytes()
+
+
 def test_numpy_scalars_in_some_batches_give_the_same_bytes(tmp_path):
     import numpy as np
 

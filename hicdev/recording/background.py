@@ -64,17 +64,15 @@ def _serve(conn) -> None:
                 break
             op = msg[0]
             if op == "batch":
-                _, t, frames, batches, events = msg
+                _, t, frames, batches, events, chunk = msg
                 rec._frames.extend(frames)
                 for topic, ts, rows in batches:
                     ch = channels[topic]
                     ch._ts.extend(ts)
                     ch._rows.extend(rows)
                 rec._events.extend(events)
-                if t is None:  # the parent's flush(): all of it now
-                    rec.flush()
-                else:  # a chunk per flush_interval of data time, however often batches come
-                    rec.tick(t)
+                if chunk:  # where the in-process Recorder would flush; else only handed over
+                    rec.flush(t)
             elif op == "channel":
                 _, topic, fields, description, digits = msg
                 try:
@@ -138,7 +136,7 @@ class BackgroundRecorder:
         self._backlog: collections.deque = collections.deque()
         self._events: list[tuple[int, bytes]] = []
         self._channels: dict[str, _Channel] = {}
-        self._last_flush = float("-inf")
+        self._last_flush = self._last_send = float("-inf")
         self.closed = False
         self._failure: str | None = None  # the child's reason, kept: a later call must not hide it
         self._expect("ok", f"cannot start the recording {path}")
@@ -199,13 +197,21 @@ class BackgroundRecorder:
         self._send(("metadata", name, dict(values)))
 
     def tick(self, t: float) -> None:
-        if t - self._last_flush >= self.send_interval:
+        if t - self._last_flush >= self.flush_interval:
             self.flush(t)
+        elif t - self._last_send >= self.send_interval:
+            self._hand_over(t, chunk=False)
 
     def flush(self, t: float | None = None) -> None:
         self._check_open()
         if t is not None:
             self._last_flush = t
+        self._hand_over(t, chunk=True)
+
+    def _hand_over(self, t: float | None, chunk: bool) -> None:
+        """Pass what was collected to the child; ``chunk``: it writes a chunk (the Recorder's flush) at t."""
+        if t is not None:
+            self._last_send = t
         batches = []
         for ch in self._channels.values():
             if ch._ts:
@@ -214,7 +220,7 @@ class BackgroundRecorder:
         frames, self._frames = self._frames, []
         self.frame_append = self._frames.append
         events, self._events = self._events, []
-        self._backlog.append(("batch", t, frames, batches, events))
+        self._backlog.append(("batch", t, frames, batches, events, chunk))
         # One select for both questions (each system call costs tens of us in a cycle here): has the
         # child said something (its error), and is there room for a batch.
         fd = self._conn.fileno()

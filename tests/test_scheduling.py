@@ -1,0 +1,49 @@
+"""The control thread's short fair-scheduler slice (hicdev/scheduling.py): asked for, and held, without root."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from hicdev.scheduling import MIN_SLICE_NS
+
+
+def kernel_has_custom_slices() -> bool:
+    """Linux 6.12 added sched_runtime for SCHED_OTHER threads (sched_setattr)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    major, minor = (int(x) for x in os.uname().release.split(".")[:2])
+    return (major, minor) >= (6, 12)
+
+
+def in_child(code: str) -> str:
+    """Run ``code`` in a fresh interpreter (the slice would stay on this test process's thread otherwise)."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                          timeout=60).stdout.strip()
+
+
+@pytest.mark.skipif(not kernel_has_custom_slices(), reason="needs Linux >= 6.12 (custom EEVDF slices); the CI "
+                    "machine has it, and elsewhere short_slice() returns False and the clock says 'fair'")
+def test_the_real_time_clock_gives_its_thread_a_short_slice_and_says_so():
+    out = in_child("from hicdev.scheduling import slice_ns\n"
+                   "from hicdev.controllers.loop import RealTimeClock\n"
+                   "before = slice_ns()\n"
+                   "c = RealTimeClock(0.001)\n"
+                   "c.start()\n"
+                   "c.wait(0)\n"
+                   "print(before, slice_ns(), c.stats()['scheduling'])")
+    before, after, scheduling = out.split(" ", 2)
+    assert int(after) == MIN_SLICE_NS != int(before)
+    assert scheduling == "fair, 0.1 ms slice"
+
+
+def test_a_thread_under_sched_fifo_keeps_it_and_gets_no_slice():
+    """short_slice() only changes a SCHED_OTHER thread; it reports False for any other policy."""
+    out = in_child("import os\n"
+                   "from hicdev.scheduling import short_slice\n"
+                   "os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))\n"
+                   "print(short_slice(), os.sched_getscheduler(0) == os.SCHED_BATCH)")
+    assert out == "False True"
