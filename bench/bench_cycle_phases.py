@@ -1,14 +1,22 @@
 """Where a real-time cycle's time goes, and why a late cycle was late (issue 17: the cause of the p99).
 
     .venv/bin/python bench/bench_cycle_phases.py [--seconds 10] [--rig rigs/linear-axes.toml] [--frozen]
-        [--no-record] [--fifo 0] [--no-slice] [--emulator-other] [--pin]
+        [--no-record] [--fifo 0] [--no-slice] [--emulator-other] [--pin] [--load N]
+
+Under ``perf sched record -- ...`` (then ``perf sched timehist``) the printed pids say whose
+scheduling delays to read and which tasks ran meanwhile (docs/real-time.md).
 
 Runs hicdev's admittance session in real time against the emulated rig in its
 own process (as ``hicdev run admittance`` does) and times every cycle's parts:
 the sleep (how late ``time.sleep`` returned), the spin, SYNC, waiting for the
 answers, reading the drivers, the safety check and the admittance, and the
-cycle's end (heartbeat, recorder tick and flush). The garbage collector's
-passes are timed through ``gc.callbacks``.
+cycle's end (heartbeat, recorder tick and hand-over). The garbage collector's
+passes are timed through ``gc.callbacks``; the controller's heartbeats on the
+wall clock give the longest silence the drives saw; the five longest stalls
+say where they happened. ``--load N`` spins N processes meanwhile (the soak's
+load), ``--no-slice`` runs the clock without its short slice,
+``--emulator-other`` puts the emulator process under SCHED_OTHER, ``--pin``
+puts the controller on the last CPU and its children on the others.
 
 Each cycle whose period error is at or beyond the p99 gets one cause, the
 first that holds:
@@ -179,7 +187,7 @@ def analyse(r: dict) -> None:
         print(f"controller heartbeat gaps ms: p50 {np.median(gaps):.1f} max {gaps.max():.1f} "
               f"(the drives stop at {r['heartbeat_watch_ms']:.0f})")
     # The longest stalls: in which part of a cycle (or in the sleep before it) the time went.
-    waits = np.column_stack([(slept - np.maximum(called, deadline - 2e-4)) * 1e6, woke * 0.0 + (woke - slept) * 1e6, dur])
+    waits = np.column_stack([oversleep, (woke - slept) * 1e6, dur])
     names = ("sleep", "spin") + PARTS
     worst = np.argsort(waits.max(axis=1))[-5:][::-1]
     print("longest stalls: " + "; ".join(f"cycle {k}: {names[int(np.argmax(waits[k]))]} {waits[k].max() / 1e3:.1f} ms"
