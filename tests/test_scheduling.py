@@ -28,15 +28,20 @@ def in_child(code: str) -> str:
 @pytest.mark.skipif(not kernel_has_custom_slices(), reason="needs Linux >= 6.12 (custom EEVDF slices); the CI "
                     "machine has it, and elsewhere short_slice() returns False and the clock says 'fair'")
 def test_the_real_time_clock_gives_its_thread_a_short_slice_and_says_so():
-    out = in_child("from hicdev.scheduling import slice_ns\n"
+    # A clean start whatever this test process's thread got from earlier tests (a child inherits it):
+    # SCHED_OTHER with a 2 ms slice.
+    out = in_child("import os\n"
+                   "from hicdev.scheduling import short_slice, slice_ns\n"
                    "from hicdev.controllers.loop import RealTimeClock\n"
+                   "os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"
+                   "assert short_slice(2_000_000)\n"
                    "before = slice_ns()\n"
                    "c = RealTimeClock(0.001)\n"
                    "c.start()\n"
                    "c.wait(0)\n"
                    "print(before, slice_ns(), c.stats()['scheduling'])")
     before, after, scheduling = out.split(" ", 2)
-    assert int(after) == MIN_SLICE_NS != int(before)
+    assert int(before) == 2_000_000 and int(after) == MIN_SLICE_NS
     assert scheduling == "fair, 0.1 ms slice"
 
 
