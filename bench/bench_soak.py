@@ -4,9 +4,10 @@
                                          [--json FILE]
 
 The session is the one `hicdev run admittance` runs: the emulated linear-axes
-rig with the arm participant, in real time on python-can's virtual bus (the
-emulators on their thread), recording through the background recorder
-process. ``--load N`` starts N processes that spin a CPU each (default 2: both
+rig with the arm participant, in real time (the emulators in their own
+process, over a socket pair), recording through the background recorder
+process. Why a loaded run without ``--fifo`` can stop on the drives' heartbeat
+watch, measured: docs/real-time.md ("The loaded soak: who starves"). ``--load N`` starts N processes that spin a CPU each (default 2: both
 cores of this machine) for the whole run; ``--load 0`` is the unloaded run.
 
 Reported: p50/p99/max period error of the SYNC clock, late cycles (deadlines
