@@ -32,7 +32,7 @@ from typing import Any
 from hicdev.recording.writer import Recorder, SampleBuffer, _check_metadata, encode_event
 
 
-MAX_BACKLOG = 40  # batches waiting for the child (40 x 50 ms = 2 s of data) before it is an error
+MAX_BACKLOG_S = 2.0  # s of data in batches waiting for the child before it is an error
 STALL_TIMEOUT = 30.0  # s without the child taking a batch while the loop waits for it (lockstep)
 
 
@@ -64,14 +64,15 @@ def _serve(conn) -> None:
                 break
             op = msg[0]
             if op == "batch":
-                _, t, frames, batches, events = msg
+                _, t, frames, batches, events, chunk = msg
                 rec._frames.extend(frames)
                 for topic, ts, rows in batches:
                     ch = channels[topic]
                     ch._ts.extend(ts)
                     ch._rows.extend(rows)
                 rec._events.extend(events)
-                rec.flush(t)
+                if chunk:  # where the in-process Recorder would flush; else only handed over
+                    rec.flush(t)
             elif op == "channel":
                 _, topic, fields, description, digits = msg
                 try:
@@ -106,12 +107,16 @@ class BackgroundRecorder:
 
     def __init__(self, path: str | Path, *, metadata: dict[str, dict[str, str]] | None = None,
                  flush_interval: float = 0.05, deterministic: bool = True, compression: str = "zstd",
-                 digits: int = 12, wait_when_behind: bool = False):
+                 digits: int = 12, wait_when_behind: bool = False, send_interval: float | None = None):
         self.path = Path(path)
         # Lockstep runs in simulated time: the loop may wait for the child (a busy
         # machine starves the niced recorder) instead of failing; in real time never.
         self.wait_when_behind = wait_when_behind
         self.flush_interval = float(flush_interval)
+        # How often (data time) the loop hands its lists to the child; the child still writes one
+        # chunk per flush_interval. Pickling 50 ms of a 1 kHz rig took 300-600 us of one cycle
+        # (bench/bench_cycle_phases.py); real-time sessions send every 10 ms to spread it.
+        self.send_interval = self.flush_interval if send_interval is None else float(send_interval)
         self.child_cpu_s = 0.0
         kwargs = dict(metadata=metadata, flush_interval=flush_interval, deterministic=deterministic,
                       compression=compression, digits=digits)
@@ -131,7 +136,7 @@ class BackgroundRecorder:
         self._backlog: collections.deque = collections.deque()
         self._events: list[tuple[int, bytes]] = []
         self._channels: dict[str, _Channel] = {}
-        self._last_flush = float("-inf")
+        self._last_flush = self._last_send = float("-inf")
         self.closed = False
         self._failure: str | None = None  # the child's reason, kept: a later call must not hide it
         self._expect("ok", f"cannot start the recording {path}")
@@ -194,11 +199,19 @@ class BackgroundRecorder:
     def tick(self, t: float) -> None:
         if t - self._last_flush >= self.flush_interval:
             self.flush(t)
+        elif t - self._last_send >= self.send_interval:
+            self._hand_over(t, chunk=False)
 
     def flush(self, t: float | None = None) -> None:
         self._check_open()
         if t is not None:
             self._last_flush = t
+        self._hand_over(t, chunk=True)
+
+    def _hand_over(self, t: float | None, chunk: bool) -> None:
+        """Pass what was collected to the child; ``chunk``: it writes a chunk (the Recorder's flush) at t."""
+        if t is not None:
+            self._last_send = t
         batches = []
         for ch in self._channels.values():
             if ch._ts:
@@ -207,26 +220,33 @@ class BackgroundRecorder:
         frames, self._frames = self._frames, []
         self.frame_append = self._frames.append
         events, self._events = self._events, []
-        self._backlog.append(("batch", t, frames, batches, events))
-        self._drain(block=t is None)
-        self._check_child()
+        self._backlog.append(("batch", t, frames, batches, events, chunk))
+        # One select for both questions (each system call costs tens of us in a cycle here): has the
+        # child said something (its error), and is there room for a batch.
+        fd = self._conn.fileno()
+        said, room, _ = select.select((fd,), (fd,), (), 0)
+        if said or self._failure is not None:
+            self._check_child()
+        self._drain(block=t is None, room=bool(room))
 
-    def _drain(self, block: bool) -> None:
+    def _drain(self, block: bool, room: bool = False) -> None:
         """Hand queued batches to the child without ever blocking the control loop.
 
         A child that falls behind (a stalled disk, say) fills the socket; the
-        batches then wait here, and a backlog of ``MAX_BACKLOG`` of them
+        batches then wait here, and a backlog of ``MAX_BACKLOG_S`` of data in them
         (seconds of data) is an error rather than a frozen control loop.
         """
         while self._backlog:
-            if not block and not select.select((), (self._conn.fileno(),), (), 0)[1]:
+            if not (block or room or select.select((), (self._conn.fileno(),), (), 0)[1]):
                 break
+            room = False  # known for the first batch only
             self._send(self._backlog.popleft())
-        if len(self._backlog) > MAX_BACKLOG and self.wait_when_behind:
-            self._wait_for_child(MAX_BACKLOG // 2)
-        if len(self._backlog) > MAX_BACKLOG:
+        most = max(2, round(MAX_BACKLOG_S / self.send_interval))
+        if len(self._backlog) > most and self.wait_when_behind:
+            self._wait_for_child(most // 2)
+        if len(self._backlog) > most:
             raise RecordingError(f"recording {self.path}: the recorder process has not taken "
-                                 f"{len(self._backlog)} batches ({len(self._backlog) * self.flush_interval:.1f} s of "
+                                 f"{len(self._backlog)} batches ({len(self._backlog) * self.send_interval:.1f} s of "
                                  "data); is the disk stalled?")
 
     def _wait_for_child(self, keep: int) -> None:
