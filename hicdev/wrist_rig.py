@@ -80,8 +80,16 @@ class WristDyadRig:
         self.emulator: EmulatedWristDyad | None = None
         self.emg = None
         spec = parse_bus(config.rig.bus)
-        # In real time the emulators run in their own process, as the linear axes' do (docs/real-time.md).
-        in_child = self.emulate and (not lockstep if emulator_process is None else emulator_process)
+        # In real time the emulators run in their own process, as the linear axes' do (docs/real-time.md);
+        # except by default with an emulated EMG board ([emg] port "pty"): the board's signal comes from the
+        # participants' activations, so they stay in this process (a board in the child is not built yet).
+        emulated_emg = config.emg is not None and config.emg.port == "pty"
+        if emulator_process is None:
+            emulator_process = not lockstep and not emulated_emg
+        elif emulator_process and emulated_emg and self.emulate:
+            raise DeviceError("the emulated EMG board ([emg] port = \"pty\") is fed by the participants in this "
+                              "process: run it with the emulators here, or name a real serial port")
+        in_child = self.emulate and emulator_process
         if in_child:
             from hicdev.emulator_process import EmulatorProcess
 

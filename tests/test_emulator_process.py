@@ -198,7 +198,8 @@ def test_a_real_time_coupling_session_runs_the_wrist_rigs_emulators_in_a_child_p
 
     cfg = load_wrist_rig(ROOT / "rigs" / "wrist-dyad.toml")
     # a loaded machine can stall the controller past the modules' 100 ms watch of its heartbeat: not the point here
-    cfg = cfg.model_copy(update={"rig": cfg.rig.model_copy(update={"master_timeout_ms": 10_000})})
+    cfg = cfg.model_copy(update={"rig": cfg.rig.model_copy(update={"master_timeout_ms": 10_000}),
+                                 "emg": None})  # an emulated EMG board keeps the emulators here (next test)
     pids = []
     sess = run_coupling(cfg, 0.3, lockstep=False, seed=1, out=tmp_path / "rt.mcap",
                         on_session=lambda s: pids.append(s.rig.emulator.pid))
@@ -208,3 +209,21 @@ def test_a_real_time_coupling_session_runs_the_wrist_rigs_emulators_in_a_child_p
     assert gone(pids[0], 5 * SLACK)
     with coupling_session(cfg, lockstep=True, seed=1) as lock:
         assert not isinstance(lock.rig.emulator, EmulatorProcess)
+
+
+def test_an_emulated_emg_board_keeps_the_wrist_rigs_emulators_in_this_process():
+    """The pty board's signal is the participants' activations: in real time they stay where the board is."""
+    from hicdev.config import load_wrist_rig
+    from hicdev.devices import DeviceError
+    from hicdev.wrist_rig import EmulatedWristDyad, WristDyadRig
+
+    cfg = load_wrist_rig(ROOT / "rigs" / "wrist-dyad.toml")
+    assert cfg.emg is not None and cfg.emg.port == "pty"
+    rig = WristDyadRig(cfg, lockstep=False)
+    try:
+        assert isinstance(rig.emulator, EmulatedWristDyad) and rig.participant is not None
+        assert rig.emg is not None
+    finally:
+        rig.close()
+    with pytest.raises(DeviceError, match="emulated EMG board"):
+        WristDyadRig(cfg, lockstep=False, emulator_process=True)
