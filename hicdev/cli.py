@@ -594,6 +594,10 @@ from hicdev.analysis.coactivation import analyze_coactivation as _coactivation  
 
 analyze.add_command(_coactivation)
 
+from hicdev.analysis.tracking import analyze_tracking as _tracking  # noqa: E402  (chapter 5, 5.4.4: docs/dyadic.md)
+
+analyze.add_command(_tracking)
+
 from hicdev.display.command import display as _display  # noqa: E402  (hicdev display: docs/display.md)
 
 main.add_command(_display)
