@@ -238,8 +238,8 @@ def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: 
     if duration is not None:
         raise click.ClickException("--duration: a protocol run lasts as long as its trials; leave --duration out "
                                    "(stop it early with e, space or Ctrl-C, and resume it later)")
-    from hicdev.experiment.dyadic import is_wrist_rig, run_command
-    if is_wrist_rig(rig_file):  # the dual wrist rig's protocols (hicdev/experiment/dyadic.py)
+    from hicdev.experiment.dyadic import is_dyadic_run, run_command
+    if is_dyadic_run(what, rig_file):  # the dual wrist rig's protocols (hicdev/experiment/dyadic.py)
         run_command(what, rig_file, bus, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command,
                     overwrite=overwrite, record=not no_record, live=live, lsl=lsl, estop_key=_estop_key_thread)
         return

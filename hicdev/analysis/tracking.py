@@ -171,6 +171,8 @@ def write_plots(conds: dict, folder: str | Path, title: str = "") -> list[Path]:
         paths.append(p)
 
     def curves(key_t, key_y, ylabel, name):
+        if not any(v.get(key_y) is not None for v in conds.values()):
+            return
         fig = Figure(figsize=(7, 4))
         ax = fig.add_subplot()
         for c, v in conds.items():

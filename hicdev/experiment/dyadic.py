@@ -53,7 +53,8 @@ DISPLAY_FIELDS = {"frame": "", "mode": "", "cursor_angle": "rad", "target_angle"
                   "frame_time_s": "s", "frame_interval_s": "s"}
 MODEL_FIELDS = {"k_w": "N m/rad", "e_hat": "rad", "e_sd": "rad", "tau_ra": "N m", "tau_ca": "N m",
                 "a_fcr": "N m", "a_ecrl": "N m"}
-PARTICIPANT_KEY = 0xD  # spawn key of the emulated participants' seeds under the emulator seed
+PARTICIPANT_KEY = 0xD
+_W1, _W2 = wrist.TARGET_OMEGAS  # spawn key of the emulated participants' seeds under the emulator seed
 
 
 def display_topic(i: int) -> str:
@@ -204,19 +205,27 @@ class DyadicApp:
                 self.stopped_at = t
                 stop = self.session.safety.stop
                 self.abort(t, f"{stop.cause}: {stop.message}" if stop else "stopped")
+            if self._phase == "calibration" and self.phases:
+                self.phases[0].cycle(t, True)
             self.coupling_app.cycle(t, True)
             return
         if not self.started:
             self._start(t)
         if self._phase == "calibration":
             self._calibrate(t)
-        elif self._phase == "rest":
+            self.coupling_app.cycle(t, True)  # recorded; the phase commands the handles itself
+            return
+        if self._phase == "rest":
             self._rest(t)
         elif self._phase == "trial":
             self._track(t)
         else:
             self._show(t, None)
-        self.coupling_app.cycle(t, False)
+        if self._phase == "rest":
+            self._return_to_start()
+            self.coupling_app.cycle(t, True)  # recorded, coupling off; the return torques are commanded
+        else:
+            self.coupling_app.cycle(t, False)
 
     # -- phases ---------------------------------------------------------------
     def _start(self, t: float) -> None:
@@ -259,6 +268,14 @@ class DyadicApp:
         self._count += 1
         self._show(t, None)
 
+    def _return_to_start(self) -> None:
+        """The rest's spring-damper towards theta = 0 (task.return_stiffness, return_damping), both handles."""
+        k, b, lim = self.task.return_stiffness, self.task.return_damping, self.cfg.limits.torque_limit
+        for enc, act in zip(self.encoders, self.coupling_app.actuators):
+            tau = -k * enc.angle - b * enc.velocity
+            act.set_torque(-lim if tau < -lim else lim if tau > lim else tau)
+            act.write()
+
     def _begin_trial(self, t: float) -> None:
         trial = self.trials[self._next]
         self._next += 1
@@ -280,7 +297,8 @@ class DyadicApp:
         if self._count >= self._trial_cycles:
             self._end_trial(t)
             return
-        target = float(wrist.multisine_target(trial.t0 + self._count * self.dt))
+        tt = trial.t0 + self._count * self.dt
+        target = wrist.TARGET_AMPLITUDE * math.sin(_W1 * tt) * math.sin(_W2 * tt)  # eq. 5.35 (scalar)
         self._show(t, target)
         e1, e2 = self.encoders
         for i, angle in enumerate((e1.angle, e2.angle)):
@@ -324,6 +342,7 @@ class DyadicApp:
                 p.target = target
 
     def _finish(self, t: float) -> None:
+        self._show(t, None)  # the last RMSE is drawn too
         self.finished = True
         self._phase = "done"
         self.emit(t, "protocol.end", self.summary())
@@ -426,29 +445,37 @@ def prepare(proto: DyadicProtocol, cfg: WristDyadConfig, seed: int | None, resum
     return rp.plan, rp.next_trial, rp.seed, rp.part, rp.session_id, rp.previous
 
 
-def make_phases(proto: DyadicProtocol, session: Session, displays, emit) -> list:
-    """The calibration phase of ``[calibration]`` (issue 12's EMG calibration), or none."""
-    path = proto.calibration_path()
-    if path is None:
-        return []
+#: the calibration phase of ``[calibration]``: a class of the phase interface (docs/dyadic.md), by default
+#: ``CalibrationPhase`` of hicdev.experiment.emg_calibration (issue 12; the lead wires it at the merge)
+CALIBRATION_MODULE, CALIBRATION_CLASS = "hicdev.experiment.emg_calibration", "CalibrationPhase"
+
+
+def calibration_phase_class(proto: DyadicProtocol, phase_class=None):
+    """The class that runs ``proto``'s [calibration], or None without one; refused if this hicdev has none."""
+    if proto.calibration_path() is None:
+        return None
+    if phase_class is not None:
+        return phase_class
+    import importlib
+
     try:
-        from hicdev.experiment.emg_calibration import CalibrationPhase
-    except ImportError:
-        raise ConfigError(f"{proto.source}: calibration: this hicdev has no EMG calibration phase "
-                          "(hicdev.experiment.emg_calibration); remove the [calibration] table") from None
-    return [CalibrationPhase(session, path, display=displays, emit=emit)]
+        return getattr(importlib.import_module(CALIBRATION_MODULE), CALIBRATION_CLASS)
+    except (ImportError, AttributeError):
+        raise ConfigError(f"{proto.source}: calibration: this hicdev has no calibration phase "
+                          f"({CALIBRATION_MODULE}.{CALIBRATION_CLASS}); remove the [calibration] table") from None
 
 
 def run_dyadic(proto: DyadicProtocol | str | Path, cfg: WristDyadConfig, *, lockstep: bool = True,
                seed: int | None = None, out: str | Path | None = None, resume: str | Path | None = None,
                command: str = "", progress: Progress | None = None, interaction: str | None = None,
                participants=None, max_trials: int | None = None, on_session=None,
-               stop_after_safety: float = 0.1, fifo_priority: int = 0) -> DyadicRun:
+               stop_after_safety: float = 0.1, fifo_priority: int = 0, phase_class=None) -> DyadicRun:
     """Run a dyadic protocol (or the rest of a session) on the wrist rig of ``cfg``; returns when it ends.
 
     ``interaction`` overrides the protocol's ``[emulated] interaction`` (benchmarks);
     ``participants`` replaces the emulated rig's participants (tests); ``max_trials`` stops
-    after that many trials of this part. Everything that can be refused is refused first.
+    after that many trials of this part; ``phase_class`` runs the [calibration] instead of the
+    default phase. Everything that can be refused is refused first.
     """
     if not isinstance(proto, DyadicProtocol):
         proto = load_dyadic(proto)
@@ -458,6 +485,7 @@ def run_dyadic(proto: DyadicProtocol | str | Path, cfg: WristDyadConfig, *, lock
         if interaction not in INTERACTION_MODELS:
             raise ConfigError(f"interaction: one of {', '.join(INTERACTION_MODELS)}, got {interaction!r}")
     plan, first, seed, part, session_id, previous = prepare(proto, cfg, seed, resume, lockstep)
+    phase_class = calibration_phase_class(proto, phase_class) if first == 0 else None  # before trial 1 only
     trials = plan.trials[first:]
     if max_trials is not None:
         trials = trials[:max_trials]
@@ -485,7 +513,8 @@ def run_dyadic(proto: DyadicProtocol | str | Path, cfg: WristDyadConfig, *, lock
             bring_up(sess)
             app = DyadicApp(sess, proto, trials, participants=seeing, progress=progress,
                             display_seed=int(seeds.node(emu_seed, PARTICIPANT_KEY, 2).generate_state(1)[0]))
-            app.phases = make_phases(proto, sess, app.displays, app.emit)
+            if phase_class is not None:
+                app.phases = [phase_class(sess, proto.calibration_path(), display=app.displays, emit=app.emit)]
             app.start()
             loop = sess.make_loop(app)
 
@@ -614,6 +643,19 @@ def is_wrist_rig(rig_file: str) -> bool:
         return False
 
 
+def is_dyadic_run(what: str, rig_file: str) -> bool:
+    """Whether ``hicdev run WHAT --rig RIG_FILE`` is this engine's: a wrist-dyad rig or a dyadic protocol."""
+    from hicdev.experiment.dyadic_protocol import is_dyadic
+    from hicdev.rigfiles import resolve_protocol
+
+    if is_wrist_rig(rig_file):
+        return True
+    try:
+        return is_dyadic(Path(resolve_protocol(what)).read_text())
+    except (ConfigError, OSError):
+        return False
+
+
 def run_command(what: str, rig_file: str, bus: str | None, *, lockstep: bool, seed: int | None, out: str | None,
                 resume: str | None, command: str, overwrite: bool, record: bool, live, lsl: bool,
                 estop_key=None) -> None:
@@ -628,6 +670,9 @@ def run_command(what: str, rig_file: str, bus: str | None, *, lockstep: bool, se
 
     if live is not None or lsl:
         raise click.ClickException("--live and --lsl are not for the wrist rig's protocols (yet)")
+    if not is_wrist_rig(rig_file):
+        raise click.ClickException(f"{what}: a dyadic protocol runs on the dual wrist rig (--rig wrist-dyad); "
+                                   f"{rig_file} is not a wrist-dyad rig file")
     cfg = load(rig_file, bus)
     try:
         path = resolve_protocol(what)

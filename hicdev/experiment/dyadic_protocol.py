@@ -59,6 +59,11 @@ class DyadicTask(_Strict):
     combinations: list[tuple[Literal["clean", "noisy"], Literal["clean", "noisy"]]] = Field(
         default_factory=lambda: [list(c) for c in ALL_COMBINATIONS],
         description="(participant 1, participant 2) scenarios, one block each, in a random order")
+    return_stiffness: float = Field(2.0, ge=0, le=20, description=(
+        "N m/rad: during the rest the rig brings each handle back to theta = 0, where the next target "
+        "starts (theta_t(t_t0) = 0), with this spring (0: off; assumed, 5.4.3 says nothing)"))
+    return_damping: float = Field(0.2, ge=0, le=2, description="N m s/rad of that return (about critical "
+                                                                "for a relaxed hand's 0.005 kg m^2)")
     cue: str = Field("The visual feedback changes", min_length=1,
                      description="shown on both displays before each block after the first (5.4.3)")
 
