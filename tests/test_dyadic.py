@@ -150,6 +150,18 @@ def test_target_coupling_and_model_channels(quick_run):
         err = [e[f"rmse{i}_deg"] for e in rec.events if e["kind"] == "trial_end"]
         assert all(0.1 < x < 6.0 for x in err), err
     assert max(np.max(np.abs(enc["theta1"])), np.max(np.abs(enc["theta2"]))) < 0.6
+    # each model heard its own scenario from its display: its estimate's SD is its own, by scenario and coupling
+    for i in (1, 2):
+        m = rec.channels[f"/wrist/model{i}"]
+        sd = {}
+        for s in starts:
+            sel = (m["t"] >= s["t"]) & (m["t"] < s["t"] + 2.0)
+            key = (s[f"scenario{i}"], s[f"scenario{3 - i}"] if s["coupled"] else None)
+            sd.setdefault(key, set()).update(np.round(m["e_sd"][sel], 12).tolist())
+        assert all(len(v) == 1 for v in sd.values()), sd  # the stationary filter: one SD per situation
+        sd = {k: v.pop() for k, v in sd.items()}
+        assert sd[("noisy", "clean")] > sd[("clean", "clean")] and sd[("noisy", "noisy")] > sd[("clean", "noisy")]
+        assert sd[("clean", "clean")] < sd[("clean", None)]  # coupled: the haptic observation helps (eq. 5.30)
 
 
 def test_the_rmse_shown_is_eq_5_36_of_the_recorded_error(quick_run):
