@@ -58,10 +58,12 @@ def _between(t: np.ndarray, t0: float, t1: float) -> slice:
 
 def read_member_trials(path: str | Path) -> tuple[list[MemberTrial], dict]:
     """Every complete trial of one recording, per participant, and the recording's protocol metadata."""
-    from hicdev.recording.reader import read_recording
+    from hicdev.recording.reader import read_channels
 
-    try:
-        rec = read_recording(str(path))
+    topics = [TARGET_TOPIC, ENCODERS_TOPIC, model_topic(1), model_topic(2)]
+    try:  # the raw CAN frames, the bulk of the file, are skipped
+        rec = read_channels(str(path), topics, {TARGET_TOPIC: ["theta_t"], ENCODERS_TOPIC: ["theta1", "theta2"],
+                                                model_topic(1): ["k_w"], model_topic(2): ["k_w"]})
     except (OSError, ValueError) as exc:
         raise TrackingError(f"{path}: cannot read the recording: {exc}") from None
     md = rec.metadata.get("protocol") or {}
