@@ -11,7 +11,10 @@ issue 11 (docs/dyadic.md).
     .venv/bin/python bench/bench_dyadic.py --seeds 1 --models 1 2a 2b --dir bench-dyadic
     .venv/bin/python bench/bench_dyadic.py --seeds 1 2 3 --models 1 2a 2b 3 --dir bench-dyadic --analyze-only
 
-A recording already in DIR is reused (only analysed) with --analyze-only.
+A recording already in DIR is reused (only analysed) with --analyze-only. ``--compare N`` measures
+instead what the protocol adds to the rig's own lockstep path: N alternating rounds of one dyadic
+trial (2 s rest + 20 s, participants, displays, model channels) and of ``hicdev run coupling``
+for the same 22 s (passive hands), both recorded; the ratio of their loop wall times.
 """
 
 from __future__ import annotations
@@ -44,6 +47,28 @@ def run_one(model: str, seed: int, out: Path) -> dict:
             "run_x_real_time": st.sim_s / wall}
 
 
+def compare(rounds: int, folder: Path) -> None:
+    from hicdev.coupling_session import run_coupling
+
+    cfg = load_wrist_rig(RIG)
+    walls = {"dyadic": [], "coupling": []}
+    for k in range(rounds):
+        for what in ("dyadic", "coupling"):
+            out = folder / f"compare-{what}-{k}.mcap"
+            out.unlink(missing_ok=True)
+            if what == "dyadic":
+                st = run_dyadic(PROTOCOL, cfg, lockstep=True, seed=1, out=out, max_trials=1).session.loop.stats
+            else:
+                st = run_coupling(cfg, 22.0, lockstep=True, seed=1, out=out).loop.stats
+            walls[what].append(st.wall_s)
+            print(f"round {k + 1} {what}: {st.sim_s:.0f} s control time in {st.wall_s:.2f} s wall "
+                  f"({st.realtime_factor:.1f}x real time)", flush=True)
+            out.unlink()
+    d, c = min(walls["dyadic"]), min(walls["coupling"])
+    print(f"RESULT best of {rounds}: dyadic trial {22 / d:.1f}x, coupling alone {22 / c:.1f}x real time; "
+          f"the protocol costs {d / c:.2f}x the rig's own lockstep path")
+
+
 def checks(c: dict) -> dict:
     e = {k: c[k]["abs_error_deg"] for k in ("CC", "CN", "NC", "NN")}
     kw = {k: c[k]["k_w_mean"] for k in ("CC", "CN", "NC", "NN")}
@@ -62,8 +87,13 @@ def main() -> None:
     ap.add_argument("--dir", type=Path, default=Path("bench-dyadic"))
     ap.add_argument("--analyze-only", action="store_true", help="analyse the recordings already in --dir")
     ap.add_argument("--json", type=Path, default=None, help="write everything measured here")
+    ap.add_argument("--compare", type=int, default=0, metavar="N",
+                    help="only compare one dyadic trial with the coupling alone, N alternating rounds")
     args = ap.parse_args()
     args.dir.mkdir(parents=True, exist_ok=True)
+    if args.compare:
+        compare(args.compare, args.dir)
+        return
     runs, pooled = [], {}
     for model in args.models:
         paths = []
