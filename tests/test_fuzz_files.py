@@ -18,6 +18,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from hicdev.config import ConfigError, parse_rig
+from hicdev.experiment.dyadic_protocol import is_dyadic, parse_dyadic
 from hicdev.experiment.schema import parse_protocol
 from hicdev.study.spec import parse_study
 
@@ -80,14 +81,19 @@ def test_rig_files_with_wrong_text(path, edits):
     _parses_or_says_why(parse_rig, edit_text(path.read_text(), edits), str(path))
 
 
+def _protocol_parser(path: Path):
+    """The wrist rig's dyadic protocols have their own parser (hicdev/experiment/dyadic_protocol.py)."""
+    return parse_dyadic if is_dyadic(path.read_text()) else parse_protocol
+
+
 @given(path=st.sampled_from(PROTOCOLS), edits=value_edits)
 def test_protocol_files_with_wrong_values(path, edits):
-    _parses_or_says_why(parse_protocol, edit_values(path.read_text(), edits), str(path))
+    _parses_or_says_why(_protocol_parser(path), edit_values(path.read_text(), edits), str(path))
 
 
 @given(path=st.sampled_from(PROTOCOLS), edits=text_edits)
 def test_protocol_files_with_wrong_text(path, edits):
-    _parses_or_says_why(parse_protocol, edit_text(path.read_text(), edits), str(path))
+    _parses_or_says_why(_protocol_parser(path), edit_text(path.read_text(), edits), str(path))
 
 
 @settings(max_examples=max(10, settings.default.max_examples // 3))  # each parse loads its rig and protocols
