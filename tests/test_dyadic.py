@@ -254,6 +254,11 @@ def test_a_session_killed_in_trial_3_resumes_at_trial_3_in_the_planned_order(tmp
     assert done1 == [0, 1, 2]
     rp = read_resume_point(first)
     assert (rp.next_trial, rp.part, rp.seed) == (3, 2, 4)
+    from hicdev.experiment.dyadic import resume_command
+    run1 = type("Run", (), {"out": str(first), "part": 1, "plan": expand_dyadic(load_dyadic(proto), 4),
+                            "session": type("S", (), {"lockstep": True, "config": load_wrist_rig(RIG)})})()
+    assert resume_command(run1, str(RIG), str(proto)).endswith(
+        f"--lockstep --seed 4 --resume {first} --out {tmp_path / 'part1-part2.mcap'}")
 
     run2 = run_dyadic(proto, load_wrist_rig(RIG), lockstep=True, resume=first, out=second)
     assert run2.completed

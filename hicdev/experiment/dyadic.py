@@ -570,7 +570,21 @@ def _default_out(proto: DyadicProtocol, seed: int, resume: str | None) -> str:
     return f"{Path(proto.source).stem or proto.name}-seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
 
 
-def format_summary(run: DyadicRun) -> list[str]:
+def resume_command(run: DyadicRun, rig_file: str, protocol_file: str) -> str:
+    """The command that continues this session (rig, bus, time base, seed, a new part's name): paste it."""
+    import shlex
+
+    p = Path(run.out)
+    stem = p.stem.rsplit("-part", 1)[0] if p.stem.rsplit("-part", 1)[-1].isdigit() else p.stem
+    args = ["hicdev", "run", protocol_file, "--rig", rig_file, "--bus", run.session.config.rig.bus]
+    if run.session.lockstep:
+        args.append("--lockstep")
+    args += ["--seed", str(run.plan.seed), "--resume", run.out,
+             "--out", str(p.with_name(f"{stem}-part{run.part + 1}{p.suffix or '.mcap'}"))]
+    return " ".join(shlex.quote(a) for a in args)
+
+
+def format_summary(run: DyadicRun, rig_file: str = "RIG", protocol_file: str = "PROTOCOL") -> list[str]:
     s = run.app.summary() if run.app else {"completed": 0, "incomplete": 0, "remaining": len(run.plan.trials)}
     lines = [f"{run.plan.protocol} (session {run.session_id[:8]}, part {run.part}, seed {run.plan.seed}): "
              f"{s['completed']} trials completed, {s['incomplete']} incomplete, {s['remaining']} of "
@@ -585,7 +599,7 @@ def format_summary(run: DyadicRun) -> list[str]:
     if run.out:
         lines.append(f"recording: {run.out}")
         if s["remaining"]:
-            lines.append(f"resume with: hicdev run {run.plan.protocol} ... --resume {run.out} --out NEW.mcap")
+            lines.append(f"resume with: {resume_command(run, rig_file, protocol_file)}")
     return lines
 
 
@@ -619,7 +633,7 @@ def run_dyadic_cli(path: str, cfg: WristDyadConfig, *, lockstep: bool, seed: int
         raise click.ClickException(str(exc)) from None
     except DeviceError as exc:
         raise click.ClickException(f"rig failure, enable lines off: {exc}") from None
-    for line in format_summary(run):
+    for line in format_summary(run, cfg.source, path):
         click.echo(line, err=True)
     if run.session.safety.stop is not None:
         sys.exit(EXIT_SAFETY_STOP)
