@@ -152,7 +152,6 @@ class DyadicApp:
         self._trial_cycles = int(round(self.task.trial_duration / self.dt))
         self._block: int | None = None
         self._trial: DyadicTrial | None = None
-        self._t_start = 0.0
         self._sq = [0.0, 0.0]
         self.started = self.finished = False
         self.stopped_at: float | None = None
@@ -279,7 +278,7 @@ class DyadicApp:
     def _begin_trial(self, t: float) -> None:
         trial = self.trials[self._next]
         self._next += 1
-        self._trial, self._t_start, self._count, self._sq = trial, t, 0, [0.0, 0.0]
+        self._trial, self._count, self._sq = trial, 0, [0.0, 0.0]
         self.coupling.coupled = trial.coupled
         self.coupling.reset()
         self.emit(t, "trial_start", trial.start_fields())
@@ -314,7 +313,6 @@ class DyadicApp:
         self._count += 1
 
     def _end_trial(self, t: float) -> None:
-        trial = self._trial
         n = max(1, self._count)
         rmse = [math.sqrt(s / n) for s in self._sq]  # eq. 5.36 over the trial's samples
         self._close_trial(t, True, rmse)
