@@ -28,7 +28,9 @@ _NO_VCAN = vcan_available()
 
 def _two_processes(tmp_path, url: str, procs: list) -> None:
     proto = tmp_path / "dyadic_quick.toml"
-    proto.write_text(quick_text(combinations='[["clean", "noisy"]]', solo_after="0"))
+    # 2 trials of 1 s: the vcan leg runs this under qemu TCG, about 16x slower (docs/vcan.md)
+    proto.write_text(quick_text(combinations='[["clean", "noisy"]]', solo_after="0", trial_duration="1.0",
+                                rest="0.1"))
     out = tmp_path / "client.mcap"
     emulator = start([*HICDEV, "emulate", "wrist-dyad", "--rig", str(RIG), "--bus", url, "--lockstep"],
                      tmp_path / "emulate.log")
@@ -47,7 +49,7 @@ def _two_processes(tmp_path, url: str, procs: list) -> None:
     assert {"/wrist/target", "/wrist/display1", "/wrist/display2", "/wrist/encoders"} <= set(rec.channels)
     assert "/wrist/model1" not in rec.channels  # no ground truth from another process
     assert "interaction_model" not in rec.metadata["protocol"]
-    res = CliRunner().invoke(main, ["analyze", "tracking", str(out), "--json", "--from", "1"])
+    res = CliRunner().invoke(main, ["analyze", "tracking", str(out), "--json", "--from", "0.5"])
     assert res.exit_code == 0, res.output
     got = json.loads(res.output)["conditions"]
     assert set(got) == {"S1", "CN", "NC"} and got["CN"]["k_w_mean"] is None
