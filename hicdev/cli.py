@@ -238,18 +238,22 @@ def run(what: str, rig_file: str, duration: float | None, lockstep: bool, seed: 
     if duration is not None:
         raise click.ClickException("--duration: a protocol run lasts as long as its trials; leave --duration out "
                                    "(stop it early with e, space or Ctrl-C, and resume it later)")
+    from hicdev.experiment.emg_calibration import run_if_calibration  # the EMG calibration (wrist rig)
+    if run_if_calibration(what, rig_file, lockstep=lockstep, seed=seed, out=out, overwrite=overwrite,
+                          record=not no_record, bus=bus, fifo=fifo, command=command, estop_key=_estop_key_thread,
+                          unsupported={"--resume": resume, "--live": live, "--lsl": lsl}):
+        return
+    from hicdev.experiment.dyadic import is_dyadic_run, run_command
+    if is_dyadic_run(what, rig_file):  # the dual wrist rig's protocols (hicdev/experiment/dyadic.py)
+        run_command(what, rig_file, bus, lockstep=lockstep, seed=seed, out=out, resume=resume, command=command,
+                    overwrite=overwrite, record=not no_record, live=live, lsl=lsl, estop_key=_estop_key_thread)
+        return
     from hicdev.devices import DeviceError
     from hicdev.experiment.engine import run_protocol_cli
     from hicdev.recording.background import RecordingError
     from hicdev.rigfiles import resolve_protocol
     from hicdev.wire.bus import BusError
 
-    from hicdev.experiment.emg_calibration import run_if_calibration  # the EMG calibration (wrist rig)
-
-    if run_if_calibration(what, rig_file, lockstep=lockstep, seed=seed, out=out, overwrite=overwrite,
-                          record=not no_record, bus=bus, fifo=fifo, command=command, estop_key=_estop_key_thread,
-                          unsupported={"--resume": resume, "--live": live, "--lsl": lsl}):
-        return
     cfg = _load(rig_file, bus)
     try:
         path = resolve_protocol(what)
@@ -598,6 +602,10 @@ analyze.add_command(_coactivation)
 from hicdev.analysis.emg_calibration import analyze_emg_calibration as _emg_cal  # noqa: E402  (5.4.2)
 
 analyze.add_command(_emg_cal)
+
+from hicdev.analysis.tracking import analyze_tracking as _tracking  # noqa: E402  (chapter 5, 5.4.4: docs/dyadic.md)
+
+analyze.add_command(_tracking)
 
 from hicdev.display.command import display as _display  # noqa: E402  (hicdev display: docs/display.md)
 
