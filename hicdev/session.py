@@ -361,3 +361,46 @@ def run_session(sess: Session, make_app, duration: float, *, bring_up=None, stop
         finally:
             sess.close()
     return sess
+
+
+def run_protocol_session(sess: Session, make_app, *, bring_up=None, on_session=None, progress=None,
+                         stop_after_safety: float = 0.1, metadata=None):
+    """Run a protocol app on ``sess`` until it finishes, or ``stop_after_safety`` s after a safety stop.
+
+    ``make_app(sess)`` builds the app after bring-up (``bring_up(sess)``, default its own); the app
+    has ``stopped_at``, ``finished``, ``abort(t, reason)``. ``on_session()`` runs before bring-up.
+    On the way out the drives are closed first, then ``metadata(app)`` ({name: record}) goes into
+    the recording and the session closes. Returns the app.
+    """
+    app = None
+    # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
+    with estop_on_signals(sess.safety):
+        try:
+            if on_session is not None:  # before bring-up: the CLI's banner and E-stop key
+                on_session()
+            (bring_up or Session.bring_up)(sess)
+            app = make_app(sess)
+            loop = sess.make_loop(app)
+
+            def until() -> bool:
+                if app.stopped_at is not None:
+                    return loop.t - app.stopped_at >= stop_after_safety
+                return app.finished
+            try:
+                loop.run(until=until)
+            except BaseException as exc:
+                app.abort(loop.t, f"error: {type(exc).__name__}: {exc}")
+                raise
+        finally:
+            if progress is not None:
+                progress.close()
+            # The drives first: nothing the recording does may keep them enabled.
+            sess.rig.close()
+            if app is not None and sess.recorder is not None and metadata is not None:
+                try:
+                    for name, record in metadata(app).items():
+                        sess.recorder.add_metadata(name, record)
+                except Exception:  # a failed recorder is reported by close() below
+                    pass
+            sess.close()
+    return app

@@ -40,7 +40,7 @@ from hicdev.experiment.dyadic_protocol import DyadicPlan, DyadicProtocol, Dyadic
 from hicdev.experiment.progress import Progress
 from hicdev.models import wrist
 from hicdev.models.wrist_hardware import HANDLE_INERTIA
-from hicdev.session import Session, estop_on_signals
+from hicdev.session import Session, run_protocol_session
 from hicdev.wrist_rig import WristDyadRig
 
 PROTOCOL_METADATA = "protocol"
@@ -502,44 +502,26 @@ def run_dyadic(proto: DyadicProtocol | str | Path, cfg: WristDyadConfig, *, lock
                    rig_factory=WristDyadRig, safety_factory=wrist_safety)
     seeing = participants if emulated and all(isinstance(p, SeeingParticipant) for p in participants or ()) \
         else None
-    app = None
-    w0 = time.perf_counter()
-    with estop_on_signals(sess.safety):
-        try:
-            if on_session is not None:
-                on_session(sess, seed)
-            bring_up(sess)
-            app = DyadicApp(sess, proto, trials, participants=seeing, progress=progress,
-                            display_seed=int(seeds.node(emu_seed, PARTICIPANT_KEY, 2).generate_state(1)[0]))
-            if phase_class is not None:
-                app.phases = [phase_class(sess, proto.calibration_path(), display=app.displays, emit=app.emit)]
-            app.start()
-            loop = sess.make_loop(app)
 
-            def until() -> bool:
-                if app.stopped_at is not None:
-                    return loop.t - app.stopped_at >= stop_after_safety
-                return app.finished
-            try:
-                loop.run(until=until)
-            except BaseException as exc:
-                app.abort(loop.t, f"error: {type(exc).__name__}: {exc}")
-                raise
-        finally:
-            if progress is not None:
-                progress.close()
-            sess.rig.close()
-            if app is not None and sess.recorder is not None:
-                try:
-                    sess.recorder.add_metadata(SUMMARY_METADATA, {k: "" if v is None else str(v)
-                                                                  for k, v in app.summary().items()})
-                    for k, s in enumerate(app.calibration_summaries):
-                        sess.recorder.add_metadata(f"{CALIBRATION_METADATA}{k or ''}",
-                                                   {key: v if isinstance(v, str) else json.dumps(v)
-                                                    for key, v in s.items()})
-                except Exception:  # a failed recorder is reported by close() below
-                    pass
-            sess.close()
+    def make_app(s: Session) -> DyadicApp:
+        app = DyadicApp(s, proto, trials, participants=seeing, progress=progress,
+                        display_seed=int(seeds.node(emu_seed, PARTICIPANT_KEY, 2).generate_state(1)[0]))
+        if phase_class is not None:
+            app.phases = [phase_class(s, proto.calibration_path(), display=app.displays, emit=app.emit)]
+        app.start()
+        return app
+
+    def metadata(app: DyadicApp) -> dict:
+        md = {SUMMARY_METADATA: {k: "" if v is None else str(v) for k, v in app.summary().items()}}
+        for k, summary in enumerate(app.calibration_summaries):
+            md[f"{CALIBRATION_METADATA}{k or ''}"] = {key: v if isinstance(v, str) else json.dumps(v)
+                                                       for key, v in summary.items()}
+        return md
+
+    w0 = time.perf_counter()
+    app = run_protocol_session(sess, make_app, bring_up=bring_up, progress=progress,
+                               on_session=None if on_session is None else lambda: on_session(sess, seed),
+                               stop_after_safety=stop_after_safety, metadata=metadata)
     return DyadicRun(sess, app, plan, part, session_id, first, str(out) if sess.recorded else None,
                      time.perf_counter() - w0)
 

@@ -34,7 +34,7 @@ from hicdev.experiment.plan import Plan, Trial, expand
 from hicdev.experiment.progress import Progress
 from hicdev.experiment.schema import ProtocolFile, check_against_rig, handle_origin, load_protocol
 from hicdev.experiment.trial import COMPLETED, TrialMachine
-from hicdev.session import Session, estop_on_signals
+from hicdev.session import Session, run_protocol_session
 
 PROTOCOL_METADATA = "protocol"
 SUMMARY_METADATA = "protocol_summary"
@@ -454,37 +454,12 @@ def run_protocol(proto: ProtocolFile | str | Path, cfg: RigConfig, *, lockstep: 
     sess = Session(cfg, lockstep=lockstep, seed=seeds.emulator_seed(seed, part), out=out,
                    command=command or " ".join(sys.argv), fifo_priority=fifo_priority, extra_metadata=md,
                    participant=participant, live=live, lsl=lsl, background_recorder=background_recorder)
-    app = None
     w0 = time.perf_counter()
-    # SIGINT/SIGTERM are E-stops for the whole session, bring-up and close included.
-    with estop_on_signals(sess.safety):
-        try:
-            if on_session is not None:  # before bring-up: the CLI's banner and E-stop key
-                on_session(sess, seed)
-            sess.bring_up()
-            app = ProtocolApp(sess, proto, trials, origin=origin, progress=progress)
-            loop = sess.make_loop(app)
-            def until() -> bool:
-                if app.stopped_at is not None:
-                    return loop.t - app.stopped_at >= stop_after_safety
-                return app.finished
-            try:
-                loop.run(until=until)
-            except BaseException as exc:
-                app.abort(loop.t, f"error: {type(exc).__name__}: {exc}")
-                raise
-        finally:
-            if progress is not None:
-                progress.close()
-            # The drives first: nothing the recording does may keep them enabled.
-            sess.rig.close()
-            if app is not None and sess.recorder is not None:
-                try:
-                    sess.recorder.add_metadata(SUMMARY_METADATA, {k: "" if v is None else str(v)
-                                                                  for k, v in app.summary().items()})
-                except Exception:  # a failed recorder is reported by close() below
-                    pass
-            sess.close()
+    app = run_protocol_session(
+        sess, lambda s: ProtocolApp(s, proto, trials, origin=origin, progress=progress), progress=progress,
+        on_session=None if on_session is None else lambda: on_session(sess, seed),
+        stop_after_safety=stop_after_safety,
+        metadata=lambda a: {SUMMARY_METADATA: {k: "" if v is None else str(v) for k, v in a.summary().items()}})
     return ProtocolRun(sess, app, plan, part, session_id, first, str(out) if sess.recorded else None,
                        time.perf_counter() - w0)
 
