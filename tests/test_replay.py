@@ -111,7 +111,8 @@ def test_replay_of_the_mcap_itself(session):
 
 def test_realtime_replay_matches_except_heartbeats(session):
     _, log = session
-    report = replay_candump(log, rig=RIG, speed=4.0)
+    # at the recorded pace (1x): at 4x a loaded machine starved the emulator's answers (issue 16)
+    report = replay_candump(log, rig=RIG, speed=1.0)
     assert not report.heartbeats_compared
     assert report.ok, report.summary()
     assert report.payloads(0x185)[1] == report.payloads(0x185)[0]
