@@ -259,3 +259,35 @@ def test_summary_lists_channels_frames_events_metadata(tmp_path):
     text = format_summary(s)
     for needle in ("/axes", "v [m/s]", "0x18FF50E5", "trial.start", "rig (text)"):
         assert needle in text
+
+
+def test_the_writer_keeps_constant_memory_however_many_chunks_it_writes(tmp_path):
+    """A chunk per flush, 20 a second: their indexes go to a file beside the recording, not to memory
+    (a 30-minute soak grew the recorder by 2 % every 2 minutes before), and come back in the summary."""
+    import tracemalloc
+
+    from hicdev.recording.writer import McapWriter
+
+    path = tmp_path / "many.mcap"
+    with open(path, "wb") as f:
+        w = McapWriter(f, compression="")
+        sid = w.add_schema("s", "jsonschema", b"{}")
+        cid = w.add_channel("/c", "json", sid, {})
+
+        def chunks(k0: int, n: int) -> None:
+            for k in range(k0, k0 + n):
+                w.add_messages(cid, [k * 1_000_000], [b'{"k": %d}' % k])
+                w.flush()
+
+        chunks(0, 200)
+        tracemalloc.start()
+        before = tracemalloc.get_traced_memory()[0]
+        chunks(200, 3000)
+        grown = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+        w.finish()
+    assert grown < 20_000, f"{grown} bytes kept for 3000 chunks"  # the list it replaces kept 374,536
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert len(summary.chunk_indexes) == 3200
+    assert [m.data for _, _, m in make_reader(open(path, "rb")).iter_messages()][-1] == b'{"k": 3199}'

@@ -25,7 +25,9 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
+import os
 import struct
+import tempfile
 import zlib
 from itertools import accumulate, chain
 from operator import methodcaller
@@ -78,6 +80,16 @@ def _compressor(compression: str):
     raise ValueError(f"compression {compression!r} is not one of {COMPRESSIONS}")
 
 
+def _spill_file(stream: IO[bytes]) -> IO[bytes]:
+    """An unlinked temporary file in the recording's directory (the same disk, so a full disk is one case)."""
+    name = getattr(stream, "name", None)
+    folder = os.path.dirname(os.path.abspath(name)) if isinstance(name, str) else None
+    try:
+        return tempfile.TemporaryFile(dir=folder)
+    except OSError:
+        return tempfile.TemporaryFile()
+
+
 class McapWriter:
     """Minimal MCAP writer: top-level schemas/channels/metadata, one chunk per flush, full summary."""
 
@@ -90,7 +102,10 @@ class McapWriter:
         self._pending: list[bytes] = []
         self._schemas: list[bytes] = []
         self._channels: list[bytes] = []
-        self._chunk_indexes: list[bytes] = []
+        # One chunk index per flush (20 a second): kept in an unlinked file beside
+        # the recording rather than in memory, so a recorder's memory does not
+        # grow with the length of the session; read back once by finish().
+        self._chunk_indexes = _spill_file(stream)
         self._metadata_indexes: list[bytes] = []
         self._chunk: list[bytes] = []
         self._chunk_bytes = 0
@@ -186,7 +201,7 @@ class McapWriter:
             self._emit(rec)
             index_bytes += len(rec)
         offsets_b = b"".join(offsets)
-        self._chunk_indexes.append(_record(OP_CHUNK_INDEX, (
+        self._chunk_indexes.write(_record(OP_CHUNK_INDEX, (
             _U64.pack(self._chunk_start) + _U64.pack(self._chunk_end) + _U64.pack(chunk_offset)
             + _U64.pack(len(chunk_rec)) + _U32.pack(len(offsets_b)) + offsets_b + _U64.pack(index_bytes)
             + _string(self._compression) + _U64.pack(len(stored)) + _U64.pack(len(records)))))
@@ -216,8 +231,12 @@ class McapWriter:
                             self._metadata_count, self._chunk_count, self._start, self._end)
         counts = b"".join(_HQ.pack(cid, self._counts[cid]) for cid in sorted(self._counts))
         stats_rec = [_record(OP_STATISTICS, stats + _U32.pack(len(counts)) + counts)]
+        self._chunk_indexes.seek(0)
+        chunk_indexes = [self._chunk_indexes.read()]  # the records back to back: one bytes is one group
+        self._chunk_indexes.close()
         for op, recs in ((OP_SCHEMA, self._schemas), (OP_CHANNEL, self._channels), (OP_STATISTICS, stats_rec),
-                         (OP_CHUNK_INDEX, self._chunk_indexes), (OP_METADATA_INDEX, self._metadata_indexes)):
+                         (OP_CHUNK_INDEX, chunk_indexes if chunk_indexes[0] else []),
+                         (OP_METADATA_INDEX, self._metadata_indexes)):
             if recs:
                 start = self._pos
                 for r in recs:
