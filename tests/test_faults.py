@@ -211,3 +211,14 @@ def test_a_starved_real_time_controller_still_sends_its_heartbeat_on_the_wall_cl
         assert not any(d.emcy.errors for d in drives)
     finally:
         sess.close()
+
+
+@pytest.mark.skipif(not __import__("hicdev.faults.process", fromlist=["x"]).can_set_wall_clock(),
+                    reason="jumping CLOCK_REALTIME needs CAP_SYS_TIME (root); CI runs as root, so it runs there")
+def test_a_wall_clock_jump_leaves_a_real_time_session_unaffected_and_the_clock_is_put_back():
+    entry = next(e for e in load_catalog() if e["inject"]["kind"] == "clock_jump")
+    offset = time.clock_gettime(time.CLOCK_REALTIME) - time.monotonic()
+    row = run_catalog(RIG, [entry])[0]
+    assert abs(time.clock_gettime(time.CLOCK_REALTIME) - time.monotonic() - offset) < 0.005
+    assert (row.outcome, row.problems, row.lost_ms) == ("unaffected", [], 0.0)
+    assert children() == []

@@ -17,9 +17,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 HICDEV = [sys.executable, "-m", "hicdev.cli"]
 DISK_BYTES = 256 * 1024   # the small filesystem of the disk-full row
 FAULT_AFTER = 1.0         # s after the recording appears (the first control cycle ran)
+JUMP_S = 3600.0           # the clock jump: CLOCK_REALTIME an hour ahead, back, an hour behind, back
+JUMP_HOLD_S = 0.3         # ... each for this long
 
 
 def _state(sw: int) -> str:
@@ -68,6 +72,29 @@ def _recorder_pid(parent: int) -> int | None:
     return None
 
 
+def can_set_wall_clock() -> bool:
+    """True if this process may set CLOCK_REALTIME (CAP_SYS_TIME): tried by setting it to what it reads."""
+    try:
+        time.clock_settime(time.CLOCK_REALTIME, time.clock_gettime(time.CLOCK_REALTIME))
+    except (PermissionError, OSError):
+        return False
+    return True
+
+
+def jump_wall_clock(by_s: float, hold_s: float = JUMP_HOLD_S) -> None:
+    """Move CLOCK_REALTIME by ``by_s`` for ``hold_s``, then put it back where it would have been.
+
+    The way back is reckoned on CLOCK_MONOTONIC (which the jump does not move), so the machine's
+    wall clock ends within microseconds of where it was; it is put back even if the wait is interrupted.
+    """
+    offset = time.clock_gettime(time.CLOCK_REALTIME) - time.monotonic()
+    time.clock_settime(time.CLOCK_REALTIME, time.monotonic() + offset + by_s)
+    try:
+        time.sleep(hold_s)
+    finally:
+        time.clock_settime(time.CLOCK_REALTIME, time.monotonic() + offset)
+
+
 def run_process_fault(entry: dict, rig_file: Path, workdir: Path):
     from hicdev.config import load_rig
     from hicdev.faults.runner import POWERED, Row, _check_no_children, _ms
@@ -75,11 +102,9 @@ def run_process_fault(entry: dict, rig_file: Path, workdir: Path):
 
     row = Row(entry["name"], entry["layer"], entry.get("deadline_ms"), entry["expected"])
     kind = entry["inject"]["kind"]
-    if kind == "clock_jump":
+    if kind == "clock_jump" and not can_set_wall_clock():
         row.outcome = "not run"
-        row.problems.append("a CLOCK_REALTIME jump needs CAP_SYS_TIME and would move the clock of everyone on "
-                            "this machine; the control loop, the drivers and the emulators time themselves on "
-                            "CLOCK_MONOTONIC (time.monotonic, time.perf_counter), which does not jump")
+        row.problems.append("a CLOCK_REALTIME jump needs CAP_SYS_TIME (root) on a machine of its own")
         return row
     if kind == "sigkill":
         return run_sigkill(row, rig_file, workdir)
@@ -124,6 +149,9 @@ def run_process_fault(entry: dict, rig_file: Path, workdir: Path):
                 proc.send_signal(signal.SIGSTOP)
                 time.sleep(0.050)
                 proc.send_signal(signal.SIGCONT)
+            elif kind == "clock_jump":
+                jump_wall_clock(+JUMP_S)
+                jump_wall_clock(-JUMP_S)
         _, err = proc.communicate(timeout=60)
         t_exit = time.monotonic()
     finally:
@@ -171,6 +199,19 @@ def run_process_fault(entry: dict, rig_file: Path, workdir: Path):
         if len(axes_t if axes_t is not None else []) == 0:
             row.problems.append("nothing recorded before the fault is readable")
         _check_states(row, states, t_inj, None, cfg)
+    elif kind == "clock_jump":
+        overruns = _stat(err, "overruns")
+        cycles = _stat(err, "ran")
+        # Control time goes on, never back, never by a second (a jump is an hour); skipped deadlines skip
+        # periods, and how many a loaded machine skips says nothing of the jump, so they are only counted.
+        steps = np.diff(axes_t) if axes_t is not None and len(axes_t) > 1 else np.zeros(0)
+        steady = bool(steps.size) and steps.min() > 0.5 * cfg.period and steps.max() < 1.0
+        row.outcome = ("unaffected" if code == 0 and stop is None and steady
+                       else f"exit {code}, stop {stop}, control time steady: {steady}")
+        row.lost_ms = _ms(((cycles or 0) - len(axes_t)) * cfg.period) if axes_t is not None else None
+        if row.lost_ms:
+            row.problems.append(f"recording has {len(axes_t)} samples, {cycles} cycles ran")
+        row.overruns = overruns
     elif kind == "starve":
         overruns = _stat(err, "overruns")
         cycles = _stat(err, "ran")
