@@ -175,7 +175,8 @@ class WristEmg:
             labels[ch] = key
         self.board = CytonBoard(port, "emg", channels=tuple(labels), gains=tuple(self.cfg.gains),
                                 on_event=self._event, stall_timeout=self.cfg.stall_timeout_s,
-                                baudrate=self.cfg.baud, clock=clock, supervise_in_reader=not lockstep)
+                                baudrate=self.cfg.baud, clock=clock, supervise_in_reader=not lockstep,
+                                reader_thread=not (lockstep and self.emulator is not None))
 
     # -- life cycle ------------------------------------------------------------------------------
     def attach(self, recorder) -> None:

@@ -16,6 +16,7 @@ byte inside an intact frame cannot be seen by anyone, BrainFlow included.
 from __future__ import annotations
 
 import collections
+import select
 import threading
 import time
 from dataclasses import dataclass
@@ -192,12 +193,15 @@ class CytonBoard:
     wall clock; a lockstep session gives its control time, so that a pause of
     the host is no stall). ``supervise_in_reader=False`` leaves the stall watch
     to the caller's :meth:`supervise` (deterministic in lockstep).
+    ``reader_thread=False`` takes the bytes off the port on the caller's thread,
+    in :meth:`wait_stream_bytes` (lockstep: the caller knows how many bytes the
+    emulator wrote, and waking a reader thread for them cost more than reading).
     """
 
     def __init__(self, port: str, name: str = "emg", channels: tuple[str, ...] | None = None,
                  gains: tuple[int, ...] = (DEFAULT_GAIN,) * CHANNELS, on_event: EventSink | None = None,
                  stall_timeout: float = 0.5, reply_timeout: float = 3.0, baudrate: int = BAUD,
-                 clock=time.monotonic, supervise_in_reader: bool = True):
+                 clock=time.monotonic, supervise_in_reader: bool = True, reader_thread: bool = True):
         if len(gains) != CHANNELS:
             raise ValueError(f"{name}: {CHANNELS} gains needed, got {len(gains)}")
         for g in gains:
@@ -215,6 +219,7 @@ class CytonBoard:
         self.baudrate = baudrate
         self.clock = clock
         self.supervise_in_reader = supervise_in_reader
+        self.reader_thread = reader_thread
         self.stream_bytes = 0  # bytes taken off the port and parsed since start()
         self._last_byte = self._last_frame = 0.0
         self._reported: str | None = None
@@ -264,8 +269,9 @@ class CytonBoard:
         self._last_byte = self._last_frame = self.clock()
         self._reported = None
         self._write(b"b")
-        self._thread = threading.Thread(target=self._reader, name=f"{self.name}-reader", daemon=True)
-        self._thread.start()
+        if self.reader_thread:
+            self._thread = threading.Thread(target=self._reader, name=f"{self.name}-reader", daemon=True)
+            self._thread.start()
 
     def stop(self) -> None:
         self._halt_reader()
@@ -317,6 +323,12 @@ class CytonBoard:
         """Wait up to ``timeout`` s until ``n`` bytes of the stream are parsed (lockstep: all the emulator
         wrote); False if the reader stopped or the time ran out first."""
         deadline = time.monotonic() + timeout
+        if not self.reader_thread:
+            while self.stream_bytes < n and self._running and time.monotonic() < deadline:
+                self._pump()
+            if self._running and select.select([self._ser.fileno()], [], [], 0)[0]:
+                self._pump()  # more than expected, or a hang-up: a closed port is found now, not as a stall
+            return self.stream_bytes >= n
         with self._cond:
             while self.stream_bytes < n and self._running:
                 left = deadline - time.monotonic()
