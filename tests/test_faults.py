@@ -17,6 +17,7 @@ import pytest
 
 from hicdev.config import ConfigError, FaultConfig, parse_rig
 from hicdev.controllers.apps import AdmittanceApp
+from hicdev.controllers.loop import RealTimeClock
 from hicdev.faults.runner import children, load_catalog, run_catalog
 from hicdev.session import Session
 from hicdev.wire.bus import open_bus
@@ -222,3 +223,31 @@ def test_a_wall_clock_jump_leaves_a_real_time_session_unaffected_and_the_clock_i
     assert abs(time.clock_gettime(time.CLOCK_REALTIME) - time.monotonic() - offset) < 0.005
     assert (row.outcome, row.problems, row.lost_ms) == ("unaffected", [], 0.0)
     assert children() == []
+
+
+class PreemptedClock(RealTimeClock):
+    """The real-time clock, with the controller losing the CPU for 2 ms right after it reckons its answer
+    window (as a loaded machine without SCHED_FIFO does): the answers come meanwhile."""
+
+    def answer_deadline(self, k):
+        deadline = super().answer_deadline(k)
+        time.sleep(0.002)
+        return deadline
+
+
+def test_answers_that_came_while_the_controller_was_off_the_cpu_count_as_answers():
+    """Found by the 30-minute loaded soak without --fifo: a safety stop 'no answer for 50 cycles from x1,
+    x2, jr3' while the emulated devices answered every SYNC; the loop gave up at its deadline without
+    reading what had arrived while it was preempted."""
+    sess = Session(rig_config(), lockstep=False)
+    try:
+        sess.bring_up()
+        app = sess.admittance_app()
+        app.start()
+        loop = sess.make_loop(app)
+        loop.clock = PreemptedClock(loop.clock.period)
+        loop.run(0.2)  # 200 SYNCs, each answered within the 2 ms the controller is away
+        assert sess.safety.stop is None, sess.safety.stop
+        assert loop.stats.late_answers <= 2, loop.stats.late_answers  # none here; before the fix, 44 of 200
+    finally:
+        sess.close()

@@ -216,6 +216,9 @@ class ControlLoop:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
+                # A controller that lost the CPU past its window finds answers that came meanwhile: a
+                # preempted loop is late, its devices are not silent (found by the loaded soak).
+                port.poll(0.0)
                 return self._all_fresh()
             port.poll(min(left, 0.0005))
             if self._all_fresh():
