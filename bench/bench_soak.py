@@ -100,7 +100,7 @@ def soak(minutes: float, fifo: int, load: int, rig: str, chunk_s: float = 5.0) -
         "overruns": sess.clock.overruns,
         "late_answers": stats.late_answers,
         "cycles_over_half_period_late": int(clock.hist[int(0.5 * period * 1e6):].sum()),
-        "safety_stop": None if stop is None else f"{stop.cause}: {stop.message}",
+        "safety_stop": None if stop is None else f"{stop.cause}: {stop.message} (at {stop.time:.1f} s of control time)",
         "recorded_samples": samples,
         "nothing_lost": samples == cycles,
         "rss_kib_start": mem0, "rss_kib_end": mem1, "rss_kib_peak": mem_peak,
