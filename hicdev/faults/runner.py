@@ -96,7 +96,10 @@ def run_rig_row(entry: dict, base, workdir: Path) -> Row:
     cfg = base.model_copy(update={"faults": [FaultConfig(**inject)]})
     lockstep = entry["mode"] == "lockstep"
     out = workdir / (f"row{abs(hash(row.fault)) % 10**8}.mcap")
-    sess = Session(cfg, lockstep=lockstep, out=out, command=f"hicdev faults: {row.fault}")
+    # The emulators on a thread of this process, in real time too: the runner reads the drives' true
+    # state and the faulty bus every cycle, which across the emulator process would be a round trip
+    # each (the process rows below run the emulator in its own process).
+    sess = Session(cfg, lockstep=lockstep, out=out, command=f"hicdev faults: {row.fault}", emulator_process=False)
     sim = sess.rig.emulator.sim
     events = []
     sess.rig.event_sinks.append(events.append)
