@@ -251,3 +251,15 @@ def test_answers_that_came_while_the_controller_was_off_the_cpu_count_as_answers
         assert loop.stats.late_answers <= 2, loop.stats.late_answers  # none here; before the fix, 44 of 200
     finally:
         sess.close()
+
+
+def test_a_real_time_row_runs_against_the_emulated_rig():
+    """The real-time rows read the drives' true state every cycle; with the emulators moved into their own
+    process by default (issue 17) 12 of them failed with "'EmulatorProcess' object has no attribute 'host'"
+    and no test ran one. This one does."""
+    entry = next(e for e in load_catalog() if e["name"] == "lost frame (x1 TPDO1)")
+    assert entry["mode"] == "realtime"
+    row = run_catalog(RIG, [entry])[0]
+    assert not row.outcome.startswith("error"), row.outcome
+    assert (row.outcome, row.problems) == (entry["expected"], [])
+    assert children() == []
