@@ -199,30 +199,24 @@ def run_process_fault(entry: dict, rig_file: Path, workdir: Path):
         if len(axes_t if axes_t is not None else []) == 0:
             row.problems.append("nothing recorded before the fault is readable")
         _check_states(row, states, t_inj, None, cfg)
-    elif kind == "clock_jump":
+    elif kind in ("clock_jump", "starve"):  # the session must go on: every cycle recorded
         overruns = _stat(err, "overruns")
         cycles = _stat(err, "ran")
-        # Control time goes on, never back, never by a second (a jump is an hour); skipped deadlines skip
-        # periods, and how many a loaded machine skips says nothing of the jump, so they are only counted.
-        steps = np.diff(axes_t) if axes_t is not None and len(axes_t) > 1 else np.zeros(0)
-        steady = bool(steps.size) and steps.min() > 0.5 * cfg.period and steps.max() < 1.0
-        row.outcome = ("unaffected" if code == 0 and stop is None and steady
-                       else f"exit {code}, stop {stop}, control time steady: {steady}")
         row.lost_ms = _ms(((cycles or 0) - len(axes_t)) * cfg.period) if axes_t is not None else None
         if row.lost_ms:
             row.problems.append(f"recording has {len(axes_t)} samples, {cycles} cycles ran")
         row.overruns = overruns
-    elif kind == "starve":
-        overruns = _stat(err, "overruns")
-        cycles = _stat(err, "ran")
-        row.outcome = "recorded and continued" if code == 0 and stop is None else f"exit {code}, stop {stop}"
-        row.detected_ms = None
-        row.lost_ms = _ms(((cycles or 0) - len(axes_t)) * cfg.period) if axes_t is not None else None
-        if row.lost_ms:
-            row.problems.append(f"recording has {len(axes_t)} samples, {cycles} cycles ran")
-        if not overruns or overruns < 40:
-            row.problems.append(f"{overruns} overruns counted for a 50 ms stall")
-        row.overruns = overruns
+        if kind == "starve":
+            row.outcome = "recorded and continued" if code == 0 and stop is None else f"exit {code}, stop {stop}"
+            if not overruns or overruns < 40:
+                row.problems.append(f"{overruns} overruns counted for a 50 ms stall")
+        else:
+            # Control time goes on, never back, never by a second (a jump is an hour); skipped deadlines
+            # skip periods, and how many a loaded machine skips says nothing of the jump: only counted.
+            steps = np.diff(axes_t) if axes_t is not None and len(axes_t) > 1 else np.zeros(0)
+            steady = bool(steps.size) and steps.min() > 0.5 * cfg.period and steps.max() < 1.0
+            row.outcome = ("unaffected" if code == 0 and stop is None and steady
+                           else f"exit {code}, stop {stop}, control time steady: {steady}")
     if row.detected_ms is not None and row.deadline_ms is not None and row.detected_ms > row.deadline_ms:
         row.problems.append(f"detected {row.detected_ms} ms after the fault, deadline {row.deadline_ms} ms")
     _check_no_children(row)

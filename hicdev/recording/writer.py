@@ -83,11 +83,7 @@ def _compressor(compression: str):
 def _spill_file(stream: IO[bytes]) -> IO[bytes]:
     """An unlinked temporary file in the recording's directory (the same disk, so a full disk is one case)."""
     name = getattr(stream, "name", None)
-    folder = os.path.dirname(os.path.abspath(name)) if isinstance(name, str) else None
-    try:
-        return tempfile.TemporaryFile(dir=folder)
-    except OSError:
-        return tempfile.TemporaryFile()
+    return tempfile.TemporaryFile(dir=os.path.dirname(os.path.abspath(name)) if isinstance(name, str) else None)
 
 
 class McapWriter:
@@ -232,10 +228,10 @@ class McapWriter:
         counts = b"".join(_HQ.pack(cid, self._counts[cid]) for cid in sorted(self._counts))
         stats_rec = [_record(OP_STATISTICS, stats + _U32.pack(len(counts)) + counts)]
         self._chunk_indexes.seek(0)
-        chunk_indexes = [self._chunk_indexes.read()]  # the records back to back: one bytes is one group
+        chunk_indexes = self._chunk_indexes.read()  # the records back to back, written as one
         self._chunk_indexes.close()
         for op, recs in ((OP_SCHEMA, self._schemas), (OP_CHANNEL, self._channels), (OP_STATISTICS, stats_rec),
-                         (OP_CHUNK_INDEX, chunk_indexes if chunk_indexes[0] else []),
+                         (OP_CHUNK_INDEX, [chunk_indexes] if chunk_indexes else []),
                          (OP_METADATA_INDEX, self._metadata_indexes)):
             if recs:
                 start = self._pos
