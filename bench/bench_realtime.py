@@ -96,22 +96,25 @@ def _bare_cycles(bus, seconds: float, cfg, fifo: int, answers: set, rpdos: dict)
     clock.start()
     w0, c0 = time.perf_counter(), time.process_time()
     late = 0
-    for k in range(int(seconds / period)):
-        clock.wait(k)
-        bus.send(sync)
-        got = 0
-        deadline = time.monotonic() + 0.7 * period
-        while got < n_answers:
-            msg = bus.recv(max(0.0, deadline - time.monotonic()))
-            if msg is None:
-                late += 1
-                break
-            if msg.arbitration_id in answers:
-                got += 1
-        for m in out:
-            bus.send(m)
-        if k % beat_every == 0:
-            bus.send(beat)
+    try:
+        for k in range(int(seconds / period)):
+            clock.wait(k)
+            bus.send(sync)
+            got = 0
+            deadline = time.monotonic() + 0.7 * period
+            while got < n_answers:
+                msg = bus.recv(max(0.0, deadline - time.monotonic()))
+                if msg is None:
+                    late += 1
+                    break
+                if msg.arbitration_id in answers:
+                    got += 1
+            for m in out:
+                bus.send(m)
+            if k % beat_every == 0:
+                bus.send(beat)
+    finally:
+        clock.stop()  # the thread as before: the next segment's children must not inherit its slice
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     return {"errors": clock.errors[: clock.n].copy(), "overruns": clock.overruns, "late": late,
             "wall": wall, "cpu": cpu, "span": clock.t_last - clock.t_first, "cycles": clock.n, "stop": None}

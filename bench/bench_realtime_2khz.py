@@ -69,26 +69,29 @@ def bare_loop(cfg, seconds: float) -> dict:
     clock.start()
     w0, c0 = time.perf_counter(), time.process_time()
     late = 0
-    for k in range(int(seconds / period)):
-        clock.wait(k)
-        for bus in ctl:
-            bus.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
-        got = 0
-        deadline = time.monotonic() + 0.7 * period
-        while True:
+    try:
+        for k in range(int(seconds / period)):
+            clock.wait(k)
             for bus in ctl:
-                while bus.recv(0.0) is not None:
+                bus.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+            got = 0
+            deadline = time.monotonic() + 0.7 * period
+            while True:
+                for bus in ctl:
+                    while bus.recv(0.0) is not None:
+                        got += 1
+                if got >= expected:
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    late += 1
+                    break
+                if ctl[0].recv(min(left, 0.0002)) is not None:  # wait on the drives' bus, as hicdev's port does
                     got += 1
-            if got >= expected:
-                break
-            left = deadline - time.monotonic()
-            if left <= 0:
-                late += 1
-                break
-            if ctl[0].recv(min(left, 0.0002)) is not None:  # wait on the drives' bus, as hicdev's port does
-                got += 1
-        for arb_id, data in rpdo:
-            ctl[0].send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+            for arb_id, data in rpdo:
+                ctl[0].send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+    finally:
+        clock.stop()  # the thread as before: the next segment's children must not inherit its slice
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     stop.set()
     for th in threads:

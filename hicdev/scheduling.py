@@ -20,11 +20,14 @@ import ctypes
 import os
 import platform
 import struct
+from dataclasses import dataclass
 
 MIN_SLICE_NS = 100_000  # the kernel's lower bound for sched_runtime of a SCHED_OTHER thread
 
 # struct sched_attr (include/uapi/linux/sched/types.h), version 1: 56 bytes
 _ATTR = struct.Struct("IIQiIQQQII")
+SCHED_FLAG_RESET_ON_FORK = 0x01  # include/uapi/linux/sched.h
+FAIR_POLICIES = (getattr(os, "SCHED_OTHER", 0), getattr(os, "SCHED_BATCH", 3), getattr(os, "SCHED_IDLE", 5))
 _SYSCALLS = {"x86_64": (314, 315), "aarch64": (274, 275)}  # sched_setattr, sched_getattr
 
 
@@ -49,19 +52,63 @@ def slice_ns(tid: int = 0) -> int | None:
     return _ATTR.unpack(buf.raw)[5]
 
 
-def short_slice(ns: int = MIN_SLICE_NS) -> bool:
-    """Give the calling thread (and threads and processes it starts later) a fair slice of ``ns``.
+def _policy() -> int:
+    """The calling thread's policy, without the reset-on-fork flag."""
+    return os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
 
-    Keeps the thread's policy (SCHED_OTHER) and nice value. Returns whether
-    the kernel holds the slice afterwards (False on another OS or machine, on
-    a kernel before 6.12, or for a thread that is not SCHED_OTHER).
-    """
+
+def _setattr(policy: int, priority: int, runtime_ns: int, reset_on_fork: bool) -> bool:
     nums = _SYSCALLS.get(platform.machine())
-    if nums is None or os.sched_getscheduler(0) != os.SCHED_OTHER:
+    if nums is None:
         return False
-    attr = _ATTR.pack(_ATTR.size, os.SCHED_OTHER, 0, os.getpriority(os.PRIO_PROCESS, 0), 0, ns, 0, 0, 0, 0)
+    nice = os.getpriority(os.PRIO_PROCESS, 0) if policy in FAIR_POLICIES else 0
+    attr = _ATTR.pack(_ATTR.size, policy, SCHED_FLAG_RESET_ON_FORK if reset_on_fork else 0, nice, priority,
+                      runtime_ns, 0, 0, 0, 0)
     try:
         _syscall(nums[0], 0, ctypes.create_string_buffer(attr, _ATTR.size), 0)
     except OSError:
         return False
-    return slice_ns() == ns
+    return True
+
+
+def short_slice(ns: int = MIN_SLICE_NS) -> bool:
+    """Give the calling thread a fair slice of ``ns``; what it starts later gets the kernel's default.
+
+    Keeps the thread's policy (SCHED_OTHER) and nice value, and sets the
+    reset-on-fork flag: a thread or process started afterwards (the recorder,
+    the next session's emulators) does not inherit the short slice, and would
+    otherwise preempt the controller as readily as it preempts them (measured:
+    a niced recorder with the inherited slice cost the second real-time session
+    in one process ~20 late cycles a second). Returns whether the kernel holds
+    the slice afterwards (False on another OS or machine, on a kernel before
+    6.12, or for a thread that is not SCHED_OTHER).
+    """
+    if _SYSCALLS.get(platform.machine()) is None or _policy() != os.SCHED_OTHER:
+        return False
+    return _setattr(os.SCHED_OTHER, 0, ns, reset_on_fork=True) and slice_ns() == ns
+
+
+@dataclass(frozen=True)
+class ThreadScheduling:
+    """What a thread had before a real-time run changed it: policy (with its flags), priority, slice."""
+
+    policy: int
+    priority: int
+    slice_ns: int | None
+
+
+def current() -> ThreadScheduling:
+    return ThreadScheduling(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, slice_ns())
+
+
+def restore(before: ThreadScheduling) -> None:
+    """Put the calling thread's scheduling back as ``current()`` found it (best effort: never raises)."""
+    reset = bool(before.policy & getattr(os, "SCHED_RESET_ON_FORK", 0))
+    policy = before.policy & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    runtime = before.slice_ns if policy in FAIR_POLICIES and before.slice_ns else 0
+    if _setattr(policy, before.priority, runtime, reset):
+        return
+    try:  # no sched_setattr here: the policy at least
+        os.sched_setscheduler(0, before.policy, os.sched_param(before.priority))
+    except (AttributeError, OSError):
+        pass

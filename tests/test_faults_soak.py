@@ -30,16 +30,22 @@ def test_the_real_time_clock_keeps_constant_memory_however_long_it_runs():
     clock = RealTimeClock(1e-6, capacity=4096)  # a 1 us period: 100 000 cycles in a fraction of a second
     clock.start()
     held = clock.errors.nbytes + clock.hist.nbytes
-    for k in range(100_000):
-        clock.wait(k)
+    try:
+        for k in range(100_000):
+            clock.wait(k)
+    finally:
+        clock.stop()
     assert clock.errors.nbytes + clock.hist.nbytes == held
     assert clock.n == 100_000 and int(clock.hist.sum()) == 100_000
     s = clock.stats()
     assert s["p50_error_us"] <= s["p99_error_us"] <= s["max_error_us"]
     small = RealTimeClock(1e-6, capacity=1000)  # no wrap: the histogram's percentiles against numpy's
     small.start()
-    for k in range(1000):
-        small.wait(k)
+    try:
+        for k in range(1000):
+            small.wait(k)
+    finally:
+        small.stop()
     e = small.errors * 1e6
     for q in (50, 99):
         assert abs(small.percentile_us(q) - np.floor(np.percentile(e, q, method="inverted_cdf"))) <= 1.0

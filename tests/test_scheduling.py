@@ -52,3 +52,49 @@ def test_a_thread_under_sched_fifo_keeps_it_and_gets_no_slice():
                    "os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))\n"
                    "print(short_slice(), os.sched_getscheduler(0) == os.SCHED_BATCH)")
     assert out == "False True"
+
+
+@pytest.mark.skipif(not kernel_has_custom_slices(), reason="needs Linux >= 6.12 (custom EEVDF slices); the CI "
+                    "machine has it")
+def test_the_clock_gives_back_the_threads_scheduling_and_nothing_it_starts_inherits_the_short_slice():
+    """Found by bench_realtime: the second real-time run in one process started its recorder with the first
+    run's 0.1 ms slice (inherited), and the niced recorder then preempted the controller on every wake-up."""
+    out = in_child("import os, subprocess, sys, threading\n"
+                   "from hicdev.scheduling import short_slice, slice_ns\n"
+                   "from hicdev.controllers.loop import RealTimeClock\n"
+                   "os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"
+                   "assert short_slice(3_000_000)\n"
+                   "c = RealTimeClock(0.001)\n"
+                   "c.start()\n"
+                   "c.wait(0)\n"
+                   "during = slice_ns()\n"
+                   "child = subprocess.run([sys.executable, '-c', 'from hicdev.scheduling import slice_ns; "
+                   "print(slice_ns())'], capture_output=True, text=True).stdout.strip()\n"
+                   "got = []\n"
+                   "t = threading.Thread(target=lambda: got.append(slice_ns()))\n"
+                   "t.start(); t.join()\n"
+                   "c.stop()\n"
+                   "print(during, child, got[0], slice_ns(), sys.getswitchinterval())")
+    during, child, thread, after, interval = out.split()
+    assert int(during) == MIN_SLICE_NS
+    assert int(child) != MIN_SLICE_NS and int(thread) != MIN_SLICE_NS  # the kernel's default (1.4 ms here)
+    assert int(after) == 3_000_000 and float(interval) == 0.005
+
+
+@pytest.mark.skipif(not kernel_has_custom_slices(), reason="needs Linux >= 6.12 (custom EEVDF slices); the CI "
+                    "machine has it")
+def test_a_second_real_time_session_in_one_process_starts_its_recorder_without_the_short_slice():
+    out = in_child("import os, tempfile\n"
+                   "from hicdev.config import load_rig\n"
+                   "from hicdev.scheduling import slice_ns\n"
+                   "from hicdev.session import run_admittance\n"
+                   "cfg = load_rig('rigs/linear-axes.toml')\n"
+                   "seen = []\n"
+                   "def status(sess):\n"
+                   "    seen.append(slice_ns(sess._file_recorder._proc.pid))\n"
+                   "for i in range(2):\n"
+                   "    run_admittance(cfg, 0.3, lockstep=False, seed=1, out=os.path.join(tempfile.mkdtemp(), "
+                   "'r.mcap'), status=status)\n"
+                   "print(*seen)")
+    first, second = (int(x) for x in out.split())
+    assert second == first  # not the controller's MIN_SLICE_NS of the run before

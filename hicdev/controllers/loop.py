@@ -25,6 +25,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hicdev.devices import Axis
+from hicdev import scheduling
 from hicdev.scheduling import short_slice
 
 
@@ -50,6 +51,9 @@ class LockstepClock:
         self.answer_timeout = 2.0  # wall seconds; only a dead peer takes this long
 
     def start(self, k: int = 0) -> None:
+        pass
+
+    def stop(self) -> None:
         pass
 
     def wait(self, k: int) -> float:
@@ -82,9 +86,15 @@ class RealTimeClock:
         self.t0 = 0.0
         self.t_first = self.t_last = 0.0
         self.scheduling = ""  # what start() obtained: "fifo N", "fair, 0.1 ms slice" or "fair"
+        self._before = None  # what start() changed, for stop()
 
     def start(self, k: int = 0) -> None:
-        """Cycle ``k`` (a loop that runs again goes on counting) is due one period from now."""
+        """Cycle ``k`` (a loop that runs again goes on counting) is due one period from now.
+
+        Changes the calling thread's scheduling, GIL switch interval and
+        collector for the run; :meth:`stop` puts them back.
+        """
+        self._before = (scheduling.current(), sys.getswitchinterval())
         # A short GIL switch interval keeps the other threads (emulator) from
         # holding the controller off for milliseconds (performance.md).
         sys.setswitchinterval(5e-4)
@@ -95,7 +105,9 @@ class RealTimeClock:
         gc.freeze()
         if self.fifo_priority and hasattr(os, "sched_setscheduler"):
             try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
+                # Reset on fork: what this thread starts later is not SCHED_FIFO unless it asks.
+                os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                                      os.sched_param(self.fifo_priority))
             except (PermissionError, OSError):
                 self.fifo_priority = 0
         # Without FIFO: a short fair slice, so that a wake-up for the deadline preempts whatever
@@ -105,6 +117,16 @@ class RealTimeClock:
         else:
             self.scheduling = "fair, 0.1 ms slice" if short_slice() else "fair"
         self.t0 = time.perf_counter() + self.period - k * self.period
+
+    def stop(self) -> None:
+        """The thread as :meth:`start` found it: a later session's children must not inherit the run's
+        short slice or SCHED_FIFO, nor the thread keep them for non-real-time work after it."""
+        if self._before is None:
+            return
+        before, self._before = self._before, None
+        scheduling.restore(before[0])
+        sys.setswitchinterval(before[1])
+        gc.unfreeze()
 
     def wait(self, k: int) -> float:
         deadline = self.t0 + k * self.period
@@ -260,6 +282,7 @@ class ControlLoop:
             while (n is None or self.k - start_k < n) and not (until and until()):
                 self.step()
         finally:
+            self.clock.stop()
             s = self.stats
             s.cycles += self.k - start_k
             s.wall_s += time.perf_counter() - w0
