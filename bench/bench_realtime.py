@@ -4,7 +4,9 @@
     .venv/bin/python bench/bench_realtime.py --live      # the live view on against off (issue 14)
 
 Both loops use the same clock (sleep to 200 us before the deadline, then
-spin). The devices answer from another process, over the socket-pair bus a
+spin) on the same CPU (the rig file's ``control_cpu``; the session places the
+emulator process and recorder on the others, and the bare loop runs against
+that placement). The devices answer from another process, over the socket-pair bus a
 real-time session uses (hicdev/wire/pair.py), in two ways:
 
 - "emulated rig": the emulated linear-axes rig in its own process, physics and
@@ -79,20 +81,20 @@ def bare_loop(seconds: float, cfg, fifo: int = 0, frozen: bool = False) -> dict:
         rpdos = {arb: data for arb, data in sent if 0x200 <= arb < 0x580}  # the last set-points of each drive
         if frozen:
             sess.rig.emulator.freeze_physics()
-        res = _bare_cycles(port.bus, seconds, cfg, fifo, answers, rpdos)
+        res = _bare_cycles(port.bus, seconds, cfg, fifo, answers, rpdos, sess.clock.cpu)
     finally:
         sess.close()
     return res
 
 
-def _bare_cycles(bus, seconds: float, cfg, fifo: int, answers: set, rpdos: dict) -> dict:
+def _bare_cycles(bus, seconds: float, cfg, fifo: int, answers: set, rpdos: dict, cpu: int | None) -> dict:
     period = cfg.period
     beat = data_frame(0x700 + cfg.rig.master_node_id, b"\x05")
     beat_every = int(round(cfg.rig.master_heartbeat_ms * 1e-3 / period))
     sync = data_frame(SYNC_ID, b"")
     out = [data_frame(arb, data) for arb, data in sorted(rpdos.items())]
     n_answers = len(answers)
-    clock = RealTimeClock(period, capacity=int(seconds / period) + 10, fifo_priority=fifo)
+    clock = RealTimeClock(period, capacity=int(seconds / period) + 10, fifo_priority=fifo, cpu=cpu)  # hicdev's placement
     clock.start()
     w0, c0 = time.perf_counter(), time.process_time()
     late = 0

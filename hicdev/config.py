@@ -181,6 +181,13 @@ class DisplayConfig(_Strict):
         return self
 
 
+def _control_cpu_field():
+    """Both rig kinds' ``control_cpu`` (hicdev.scheduling.cpu_plan)."""
+    return Field("auto", description="real time: the CPU of the control thread; 'auto' = the last one the process "
+                                     "may use (with 2 or more), the session's helper processes (emulators, recorder, "
+                                     "live view) on the others; 'none' = the kernel's choice (hicdev/scheduling.py)")
+
+
 class RigSection(_Strict):
     name: str
     kind: Literal["linear-axes"] = "linear-axes"
@@ -189,6 +196,7 @@ class RigSection(_Strict):
     emulator_peer: bool = Field(False, description="the bus is served by an emulator in another process "
                                                    "(hicdev emulate), not by real drives: lockstep is allowed")
     period_us: int = Field(1000, ge=250, le=20000, description="control cycle (SYNC) period")
+    control_cpu: int | Literal["auto", "none"] = _control_cpu_field()
     bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000, description="CAN bitrate of the rig's bus(es), "
                          "bit/s (CAN 2.0: at most 1 Mbit/s); the bus budget of one cycle is checked against it")
     frame_set: Literal["full", "lean"] = Field(
@@ -460,6 +468,7 @@ class WristRigSection(_Strict):
     emulator_peer: bool = Field(False, description="the bus is served by hicdev emulate wrist-dyad in another "
                                                    "process, not by the real rig: lockstep is allowed")
     period_us: int = Field(1000, ge=250, le=20000, description="control cycle (SYNC) period")
+    control_cpu: int | Literal["auto", "none"] = _control_cpu_field()
     heartbeat_ms: int = Field(100, ge=10, le=10000, description="the modules' heartbeat")
     master_node_id: int = Field(127, ge=1, le=127, description="the controller's own heartbeat node id")
     master_heartbeat_ms: int = Field(20, ge=5, le=10000, description="how often the controller's heartbeat goes out")

@@ -112,3 +112,38 @@ def restore(before: ThreadScheduling) -> None:
         os.sched_setscheduler(0, before.policy, os.sched_param(before.priority))
     except (AttributeError, OSError):
         pass
+
+
+def cpu_plan(setting: int | str) -> tuple[int | None, set[int]]:
+    """Where a real-time session runs: (the control thread's CPU, its helper processes' CPUs).
+
+    ``setting`` is the rig file's ``control_cpu``: "auto" puts the control thread
+    on the last CPU this process may use and the session's helpers (emulator
+    process, recorder, live view) on the others, when it may use two or more;
+    an int names the control thread's CPU; "none" leaves placement to the
+    kernel: (None, set()). Measured (bench/bench_cycle_phases.py --pin,
+    docs/real-time.md): the emulator process, woken by a SYNC on the
+    controller's core, took that core from the controller mid-cycle.
+    """
+    if setting == "none" or not hasattr(os, "sched_getaffinity"):
+        return None, set()
+    allowed = os.sched_getaffinity(0)
+    if setting == "auto":
+        if len(allowed) < 2:
+            return None, set()
+        control = max(allowed)
+    else:
+        if setting not in allowed:
+            raise ValueError(f"control_cpu = {setting}: this process may run on CPUs {sorted(allowed)} only")
+        control = int(setting)
+    return control, allowed - {control}
+
+
+def confine(pid: int, cpus: set[int]) -> bool:
+    """Every thread of process ``pid`` onto ``cpus`` (new threads inherit it); False if it is gone."""
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setaffinity(int(tid), cpus)
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        return False
+    return True

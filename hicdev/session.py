@@ -24,6 +24,7 @@ from hicdev.controllers.apps import AdmittanceApp
 from hicdev.controllers.loop import ControlLoop, LockstepClock, RealTimeClock
 from hicdev.controllers.safety import SafetySupervisor
 from hicdev.rig import LinearAxesRig
+from hicdev.scheduling import confine, cpu_plan
 
 
 RT_SEND_INTERVAL = 0.01  # s of data between hand-overs to the recorder process in real time
@@ -94,6 +95,12 @@ class Session:
             config = config.model_copy(update={"emulator": config.emulator.model_copy(update={"seed": seed})})
         # read before anything is opened: a bad value costs no recording file
         answer_timeout = lockstep_answer_timeout(LockstepClock(config.period).answer_timeout) if lockstep else None
+        control_cpu, self._helper_cpus = None, set()
+        if not lockstep:
+            try:
+                control_cpu, self._helper_cpus = cpu_plan(getattr(config.rig, "control_cpu", "auto"))
+            except ValueError as exc:
+                raise ConfigError(f"{config.source or '<rig>'}: rig.{exc}") from None
         self.config = config
         self.lockstep = lockstep
         self.seed = config.emulator.seed
@@ -169,7 +176,8 @@ class Session:
                                            on_event=self._event)
         self.rig.event_sinks.append(self.safety.device_event)
         period = config.period
-        self.clock = LockstepClock(period) if lockstep else RealTimeClock(period, fifo_priority=fifo_priority)
+        self.clock = LockstepClock(period) if lockstep else RealTimeClock(period, fifo_priority=fifo_priority,
+                                                                          cpu=control_cpu)
         if lockstep:
             self.clock.answer_timeout = answer_timeout
         self.loop: ControlLoop | None = None
@@ -246,8 +254,22 @@ class Session:
             if on_cycle is not None:
                 on_cycle(t)
 
+        self._place_helpers()
         self.loop = ControlLoop(port, self.rig.devices, self.safety, app, self.clock, on_cycle_end=on_cycle_end)
         return self.loop
+
+    def helper_pids(self) -> list[int]:
+        """The processes this session started: the emulator process, the recorder, the live view's."""
+        emulator = getattr(self.rig, "emulator", None)
+        candidates = [getattr(emulator, "pid", None), getattr(self._file_recorder, "pid", None)]
+        candidates += [getattr(p, "pid", None) for p in (self.live.publishers if self.live else [])]
+        return [pid for pid in candidates if isinstance(pid, int)]
+
+    def _place_helpers(self) -> None:
+        """Real time: the helper processes off the control thread's CPU (rig.control_cpu)."""
+        if self._helper_cpus:
+            for pid in self.helper_pids():
+                confine(pid, self._helper_cpus)
 
     def admittance_app(self, perturbation=None) -> AdmittanceApp:
         a = self.config.admittance

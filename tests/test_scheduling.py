@@ -98,3 +98,49 @@ def test_a_second_real_time_session_in_one_process_starts_its_recorder_without_t
                    "print(*seen)")
     first, second = (int(x) for x in out.split())
     assert second == first  # not the controller's MIN_SLICE_NS of the run before
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="placement needs 2 CPUs; the CI machine has 2")
+def test_a_real_time_session_runs_its_control_thread_on_the_last_cpu_and_its_helpers_on_the_others():
+    """Found by bench_cycle_phases --pin: the emulator process, woken by a SYNC on the controller's core,
+    took it from the controller mid-cycle (p99 period error 33-90 us unplaced, 0.1 us placed)."""
+    out = in_child("import json, os, tempfile\n"
+                   "from hicdev.config import load_rig\n"
+                   "from hicdev.session import run_admittance\n"
+                   "cfg = load_rig('rigs/linear-axes.toml')\n"
+                   "seen = {}\n"
+                   "def status(sess):\n"
+                   "    def cycle(t):\n"
+                   "        if not seen:\n"
+                   "            seen['control'] = sorted(os.sched_getaffinity(0))\n"
+                   "            seen['helpers'] = [sorted(os.sched_getaffinity(int(tid))) for pid in sess.helper_pids()\n"
+                   "                               for tid in os.listdir(f'/proc/{pid}/task')]\n"
+                   "            seen['n_helpers'] = len(sess.helper_pids())\n"
+                   "            seen['scheduling'] = sess.clock.scheduling\n"
+                   "    return cycle\n"
+                   "before = sorted(os.sched_getaffinity(0))\n"
+                   "sess = run_admittance(cfg, 0.2, lockstep=False, seed=1, out=os.path.join(tempfile.mkdtemp(), "
+                   "'r.mcap'), status=status)\n"
+                   "seen['before'], seen['after'] = before, sorted(os.sched_getaffinity(0))\n"
+                   "print(json.dumps(seen))")
+    import json
+
+    seen = json.loads(out)
+    cpus = seen["before"]
+    assert seen["control"] == [cpus[-1]] and seen["scheduling"].endswith(f"CPU {cpus[-1]}")
+    assert seen["n_helpers"] == 2  # the emulator process and the recorder
+    assert seen["helpers"] and all(h == cpus[:-1] for h in seen["helpers"])
+    assert seen["after"] == cpus
+
+
+def test_control_cpu_none_leaves_placement_to_the_kernel_and_a_cpu_it_may_not_use_is_refused():
+    from hicdev.config import ConfigError, load_rig
+    from hicdev.scheduling import cpu_plan
+    from hicdev.session import Session
+
+    assert cpu_plan("none") == (None, set())
+    cfg = load_rig("rigs/linear-axes.toml")
+    bad = cfg.model_copy(update={"rig": cfg.rig.model_copy(update={"control_cpu": 4096})})
+    with pytest.raises(ConfigError, match=r"rig.control_cpu = 4096: this process may run on CPUs \["):
+        Session(bad, lockstep=False, seed=1)
+    Session(bad, lockstep=True, seed=1).close()  # lockstep does not place anything: no error

@@ -72,10 +72,12 @@ HIST_BINS = 100_000  # period errors kept to the microsecond up to 100 ms
 class RealTimeClock:
     lockstep = False
 
-    def __init__(self, period: float, spin: float = 0.0002, capacity: int = 0, fifo_priority: int = 0):
+    def __init__(self, period: float, spin: float = 0.0002, capacity: int = 0, fifo_priority: int = 0,
+                 cpu: int | None = None):
         self.period = period
         self.spin = spin
         self.fifo_priority = fifo_priority
+        self.cpu = cpu  # the CPU the control thread runs on during a run; None = the kernel's choice
         # The last ``capacity`` period errors (a ring: a long session's memory does not grow, and no
         # cycle pays for copying a doubled array); the whole run's statistics come from a histogram.
         self.errors = np.zeros(capacity or 1 << 16)
@@ -94,7 +96,10 @@ class RealTimeClock:
         Changes the calling thread's scheduling, GIL switch interval and
         collector for the run; :meth:`stop` puts them back.
         """
-        self._before = (scheduling.current(), sys.getswitchinterval())
+        self._before = (scheduling.current(), sys.getswitchinterval(),
+                        os.sched_getaffinity(0) if self.cpu is not None else None)
+        if self.cpu is not None:
+            os.sched_setaffinity(0, {self.cpu})  # this thread only (0: the calling thread)
         # A short GIL switch interval keeps the other threads (emulator) from
         # holding the controller off for milliseconds (performance.md).
         sys.setswitchinterval(5e-4)
@@ -116,6 +121,8 @@ class RealTimeClock:
             self.scheduling = f"fifo {self.fifo_priority}"
         else:
             self.scheduling = "fair, 0.1 ms slice" if short_slice() else "fair"
+        if self.cpu is not None:
+            self.scheduling += f", CPU {self.cpu}"
         self.t0 = time.perf_counter() + self.period - k * self.period
 
     def stop(self) -> None:
@@ -126,6 +133,8 @@ class RealTimeClock:
         before, self._before = self._before, None
         scheduling.restore(before[0])
         sys.setswitchinterval(before[1])
+        if before[2] is not None:
+            os.sched_setaffinity(0, before[2])
         gc.unfreeze()
 
     def wait(self, k: int) -> float:

@@ -73,6 +73,7 @@ class FoxgloveProcess:
         self._proc = subprocess.Popen([sys.executable, "-m", "hicdev.live.process", str(theirs.fileno())],
                                       pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
                                       start_new_session=True)  # Ctrl-C is the controller's, which closes us
+        self.pid = self._proc.pid  # the session places it off the control thread's CPU
         theirs.close()
         self._sock = ours
         # Batches go through a second socket object without a timeout (see hicdev/wire/pair.py: with

@@ -128,6 +128,7 @@ class BackgroundRecorder:
             [sys.executable, "-m", "hicdev.recording.background", str(theirs.fileno())],
             pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
             start_new_session=True)  # a terminal's Ctrl-C is for the controller, which then closes us
+        self.pid = self._proc.pid  # the session places it off the control thread's CPU
         theirs.close()
         self._conn = Connection(ours.detach())
         self._send(("start", os.fspath(path), kwargs))
