@@ -70,6 +70,46 @@ def test_the_pair_bus_carries_frames_in_order_with_their_flags_and_ends_when_a_s
     theirs.shutdown()
 
 
+def test_corked_frames_cross_as_one_packet_in_order_and_read_nowait_keeps_that_order():
+    a, b = socket_pair()
+    ours, theirs = PairBus(a, "a"), PairBus(b, "b")
+    controls = []
+    theirs.on_control = controls.append
+    burst = [can.Message(arbitration_id=0x181 + i, data=bytes([i] * (i % 9)), is_extended_id=False)
+             for i in range(5)]
+    burst.append(can.Message(arbitration_id=0x1ABCDE, data=b"\xAA", is_extended_id=True))
+    ours.cork()
+    for m in burst:
+        ours.send(m)
+    assert theirs.read_nowait() is None  # held: nothing on the wire yet
+    ours.uncork()
+    ours.send_control(("note", 1))
+    ours.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+    # one packet for the burst: the next read gets the first frame, the rest wait in order
+    got = [theirs.read_nowait() for _ in range(len(burst) + 1)]
+    assert [(g.arbitration_id, g.is_extended_id, bytes(g.data)) for g in got[:-1]] == \
+           [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in burst]
+    assert got[-1].arbitration_id == 0x080 and got[-1].dlc == 0
+    assert controls == [("note", 1)] and theirs.read_nowait() is None
+    # a corked burst read while a control reply is awaited is kept, in order, for recv()
+    ours.cork()
+    for m in burst[:3]:
+        ours.send(m)
+    ours.uncork()
+    ours.send_control(("reply", 2))
+    assert theirs.wait_control(1.0) == ("reply", 2)
+    assert [theirs.recv(0.0).arbitration_id for _ in range(3)] == [0x181, 0x182, 0x183]
+    # one held frame goes as a plain frame packet; an empty cork sends nothing
+    ours.cork()
+    ours.uncork()
+    ours.cork()
+    ours.send(burst[1])
+    ours.uncork()
+    assert theirs.recv(1.0).arbitration_id == 0x182 and theirs.read_nowait() is None
+    ours.shutdown()
+    theirs.shutdown()
+
+
 def test_a_real_time_session_runs_its_emulators_in_a_child_process_that_ends_with_it(tmp_path):
     pids = []
     sess = run_admittance(load_rig(RIG), 0.3, lockstep=False, seed=1, out=tmp_path / "rt.mcap",

@@ -179,12 +179,26 @@ class ThreadedHost(_Host):
             node.tick(now)
 
     def drain(self) -> None:
-        """Handle every frame that has arrived, without waiting, then tick once."""
-        recv, handle = self.bus.recv, self._handle
-        msg = recv(0.0)
-        while msg is not None:
-            handle(msg)
-            msg = recv(0.0)
+        """Handle every frame that has arrived, without waiting, then tick once.
+
+        On a bus that can hold its sends (hicdev.wire.pair.PairBus.cork) the
+        answers go out together when the arrived frames are handled: one
+        system call for a SYNC's TPDOs and sensor frames, not one per frame.
+        """
+        bus = self.bus
+        handle = self._handle
+        recv = getattr(bus, "read_nowait", None) or (lambda: bus.recv(0.0))
+        cork = getattr(bus, "cork", None)
+        if cork is not None:
+            cork()
+        try:
+            msg = recv()
+            while msg is not None:
+                handle(msg)
+                msg = recv()
+        finally:
+            if cork is not None:
+                bus.uncork()
         self.tick()
 
     def close(self, timeout: float = 2.0) -> None:

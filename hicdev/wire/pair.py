@@ -11,10 +11,13 @@ group no other session uses); the kernel keeps packet boundaries and order;
 and when one process dies the other reads end-of-file at once, so an emulator
 whose controller was killed notices and exits.
 
-Two kinds of packet share the socket, in order:
+Three kinds of packet share the socket, in order:
 
 - a frame: ``<BIB8s``: kind 0, arbitration id with python-can's flag bits
   (extended, remote, error), DLC, data;
+- frames: kind 2 and several ``<IB8s`` records, in bus order: what one side
+  sent while :meth:`PairBus.cork` held its sends (the emulator host's answers
+  to one SYNC: one system call instead of one per frame);
 - a control message: kind 1 and a pickled object. The emulator process takes
   its start-up, inspection requests and shutdown this way, in wire order with
   the frames: a request sent after a frame is handled after that frame.
@@ -37,8 +40,9 @@ import can
 
 from hicdev.wire.frames import data_frame
 
-FRAME, CONTROL = 0, 1
+FRAME, CONTROL, FRAMES = 0, 1, 2
 _FRAME = struct.Struct("<BIB8s")
+_RECORD = struct.Struct("<IB8s")  # one frame of a FRAMES packet
 _EXT, _RTR, _ERR = 1 << 29, 1 << 30, 1 << 31
 _ID = (1 << 29) - 1
 MAX_PACKET = 1 << 20
@@ -68,7 +72,6 @@ class PairBus(can.BusABC):
 
     def __init__(self, sock: socket.socket, channel: str = "pair",
                  on_control: Callable[[Any], None] | None = None, **kwargs):
-        sock.settimeout(None)
         self._sock = sock
         # Sends go through a second socket object on the same file, left without a timeout: with one,
         # CPython polls for room before each send, and a Unix datagram socket polls "full" once the
@@ -80,16 +83,26 @@ class PairBus(can.BusABC):
         self._peer = channel
         self._buf = bytearray(MAX_PACKET)
         self._view = memoryview(self._buf)
+        self._corked: list[bytes] | None = None  # records held by cork(), sent by uncork()
+        # Non-blocking for good, waits by select: settimeout() before every read cost an ioctl, and a
+        # read with a timeout a poll before the recv (strace: 15 ioctl per real-time cycle).
+        sock.setblocking(False)
         super().__init__(channel=channel, **kwargs)
 
     # -- packets ---------------------------------------------------------
     def _read(self, timeout: float | None) -> memoryview | None:
         """The next packet, a view of the receive buffer valid until the next read; None on timeout."""
         sock = self._sock
-        sock.settimeout(timeout)
         try:
-            n = sock.recv_into(self._buf)  # recv(MAX_PACKET) would allocate (and fault in) 1 MiB per frame
-        except (BlockingIOError, TimeoutError):
+            try:
+                n = sock.recv_into(self._buf)  # recv(MAX_PACKET) would allocate (and fault in) 1 MiB per frame
+            except BlockingIOError:
+                if timeout is not None and timeout <= 0:
+                    return None
+                if not select.select((sock,), (), (), timeout)[0]:
+                    return None
+                n = sock.recv_into(self._buf)
+        except BlockingIOError:
             return None
         except OSError as exc:
             raise PeerGone(f"{self._peer}: the other process is gone ({exc})") from None
@@ -130,6 +143,37 @@ class PairBus(can.BusABC):
                            is_remote_frame=bool(aid & _RTR), is_error_frame=bool(aid & _ERR), dlc=dlc,
                            data=data[:dlc] if not aid & _RTR else None, check=False)
 
+    @staticmethod
+    def _decode_many(pkt) -> list[can.Message]:
+        """The frames of a FRAMES packet, in order."""
+        now = time.time()
+        msgs = []
+        for aid, dlc, data in _RECORD.iter_unpack(pkt[1:]):
+            if aid & (_EXT | _RTR | _ERR):
+                msg = can.Message(timestamp=now, arbitration_id=aid & _ID, is_extended_id=bool(aid & _EXT),
+                                  is_remote_frame=bool(aid & _RTR), is_error_frame=bool(aid & _ERR), dlc=dlc,
+                                  data=data[:dlc] if not aid & _RTR else None, check=False)
+            else:
+                msg = data_frame(aid, data[:dlc])
+                msg.timestamp = now
+            msgs.append(msg)
+        return msgs
+
+    # -- holding sends -----------------------------------------------------
+    def cork(self) -> None:
+        """Hold the frames sent from now on; :meth:`uncork` sends them as one packet, in order."""
+        if self._corked is None:
+            self._corked = []
+
+    def uncork(self) -> None:
+        held, self._corked = self._corked, None
+        if not held:
+            return
+        if len(held) == 1:
+            self._write(bytes((FRAME,)) + held[0])
+        else:
+            self._write(bytes((FRAMES,)) + b"".join(held))
+
     # -- python-can ------------------------------------------------------
     def fileno(self) -> int:
         """The receiving socket, for ``select`` (the emulator process serves two pairs on one thread)."""
@@ -143,6 +187,9 @@ class PairBus(can.BusABC):
             aid |= _RTR
         if msg.is_error_frame:
             aid |= _ERR
+        if self._corked is not None:
+            self._corked.append(_RECORD.pack(aid, msg.dlc, bytes(msg.data)))
+            return
         self._write(_FRAME.pack(FRAME, aid, msg.dlc, bytes(msg.data)))
 
     def _recv_internal(self, timeout: float | None):
@@ -156,9 +203,35 @@ class PairBus(can.BusABC):
                 return None, True
             if pkt[0] == FRAME:
                 return self._decode(pkt), True
+            if pkt[0] == FRAMES:  # (nothing is pending here: it was returned first)
+                first, *rest = self._decode_many(pkt)
+                self._pending.extend(rest)
+                return first, True
             self._control(pickle.loads(pkt[1:]))
             if left == 0.0:
                 return None, True
+
+    def read_nowait(self) -> can.Message | None:
+        """The next frame that has arrived, or None; no waiting (the hot path of both ends).
+
+        As ``recv(0.0)`` without python-can's per-call bookkeeping (this bus
+        filters nothing: ``_recv_internal`` says so); control messages read
+        meanwhile go to ``on_control``.
+        """
+        if self._pending:
+            return self._pending.popleft()
+        while True:
+            pkt = self._read(0.0)
+            if pkt is None:
+                return None
+            kind = pkt[0]
+            if kind == FRAME:
+                return self._decode(pkt)
+            if kind == FRAMES:
+                first, *rest = self._decode_many(pkt)
+                self._pending.extend(rest)
+                return first
+            self._control(pickle.loads(pkt[1:]))
 
     def _control(self, obj: Any) -> None:
         if self.on_control is not None:
@@ -178,6 +251,8 @@ class PairBus(can.BusABC):
                 raise TimeoutError(f"{self._peer}: no answer within {timeout:g} s")
             if pkt[0] == FRAME:
                 self._pending.append(self._decode(pkt))
+            elif pkt[0] == FRAMES:
+                self._pending.extend(self._decode_many(pkt))
             else:
                 return pickle.loads(pkt[1:])
 

@@ -35,7 +35,10 @@ class CanPort:
         self._subs: dict[int, list[Handler]] = {}
         self._catch_all: list[Handler] = []
         self.taps: list[Tap] = []
+        # The lockstep hub's queue: frames arrive only when sent, in order (no tapping before a send).
         self._nowait = getattr(bus, "recv_nowait", None)
+        # A bus that reads what has arrived cheaper than recv(0.0) (the socket pair); else recv(0.0).
+        self._read_nowait = getattr(bus, "read_nowait", None) or (lambda: bus.recv(0.0))
         self._early: collections.deque[can.Message] = collections.deque()  # tapped, not yet dispatched
         self._linked: list[CanPort] = []  # other channels of the rig, driven with this one (link())
         self.sync_count = 0           # SYNC frames sent by sync()
@@ -111,8 +114,9 @@ class CanPort:
         while the controller is busy; it is tapped now and dispatched by the
         next poll(). The lockstep hub needs none of this: it delivers in order.
         """
+        read = self._read_nowait
         while True:
-            msg = self.bus.recv(0.0)
+            msg = read()
             if msg is None:
                 return
             if not (msg.is_error_frame or msg.is_remote_frame):
@@ -158,11 +162,14 @@ class CanPort:
             while early:
                 self._dispatch(early.popleft(), tapped=True)
                 n += 1
-            msg = self.bus.recv(0.0 if n else timeout)
+            read = self._read_nowait
+            msg = read()
+            if msg is None and timeout and not n:
+                msg = self.bus.recv(timeout)
             while msg is not None:
                 self._dispatch(msg)
                 n += 1
-                msg = self.bus.recv(0.0)
+                msg = read()
         if self._linked:
             for other in self._linked:
                 n += other.poll(0.0)
