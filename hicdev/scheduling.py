@@ -20,6 +20,7 @@ import ctypes
 import os
 import platform
 import struct
+import sys
 from dataclasses import dataclass
 
 MIN_SLICE_NS = 100_000  # the kernel's lower bound for sched_runtime of a SCHED_OTHER thread
@@ -147,3 +148,18 @@ def confine(pid: int, cpus: set[int]) -> bool:
     except (FileNotFoundError, ProcessLookupError, PermissionError):
         return False
     return True
+
+
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30  # include/uapi/linux/prctl.h
+
+
+def timer_slack_ns(ns: int | None = None) -> int | None:
+    """The calling thread's timer slack in ns (how late the kernel may end its sleeps, 50 us by
+    default); with ``ns``, set it first. None where unknown (another OS)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    libc = ctypes.CDLL(None, use_errno=True)
+    if ns is not None and libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
+        return None
+    value = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    return None if value < 0 else value

@@ -60,10 +60,10 @@ def test_the_clock_gives_back_the_threads_scheduling_and_nothing_it_starts_inher
     """Found by bench_realtime: the second real-time run in one process started its recorder with the first
     run's 0.1 ms slice (inherited), and the niced recorder then preempted the controller on every wake-up."""
     out = in_child("import os, subprocess, sys, threading\n"
-                   "from hicdev.scheduling import short_slice, slice_ns\n"
+                   "from hicdev.scheduling import short_slice, slice_ns, timer_slack_ns\n"
                    "from hicdev.controllers.loop import RealTimeClock\n"
                    "os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"
-                   "assert short_slice(3_000_000)\n"
+                   "assert short_slice(3_000_000) and timer_slack_ns(50_000) == 50_000\n"
                    "c = RealTimeClock(0.001)\n"
                    "c.start()\n"
                    "c.wait(0)\n"
@@ -73,12 +73,15 @@ def test_the_clock_gives_back_the_threads_scheduling_and_nothing_it_starts_inher
                    "got = []\n"
                    "t = threading.Thread(target=lambda: got.append(slice_ns()))\n"
                    "t.start(); t.join()\n"
+                   "slack = timer_slack_ns()\n"
                    "c.stop()\n"
-                   "print(during, child, got[0], slice_ns(), sys.getswitchinterval())")
-    during, child, thread, after, interval = out.split()
+                   "print(during, child, got[0], slice_ns(), sys.getswitchinterval(), slack, timer_slack_ns())")
+    during, child, thread, after, interval, slack_during, slack_after = out.split()
     assert int(during) == MIN_SLICE_NS
     assert int(child) != MIN_SLICE_NS and int(thread) != MIN_SLICE_NS  # the kernel's default (1.4 ms here)
     assert int(after) == 3_000_000 and float(interval) == 0.005
+    # the sleep's timer slack: 1 us during the run (measured: sleep p99 70 -> 20-28 us late), 50 us again after
+    assert int(slack_during) == 1000 and int(slack_after) == 50_000
 
 
 @pytest.mark.skipif(not kernel_has_custom_slices(), reason="needs Linux >= 6.12 (custom EEVDF slices); the CI "

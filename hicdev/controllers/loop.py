@@ -71,6 +71,7 @@ HIST_BINS = 100_000  # period errors kept to the microsecond up to 100 ms
 
 class RealTimeClock:
     lockstep = False
+    timer_slack_ns = 1000  # the control thread's timer slack during a run; 0 = leave the thread's own
 
     def __init__(self, period: float, spin: float = 0.0002, capacity: int = 0, fifo_priority: int = 0,
                  cpu: int | None = None):
@@ -97,7 +98,12 @@ class RealTimeClock:
         collector for the run; :meth:`stop` puts them back.
         """
         self._before = (scheduling.current(), sys.getswitchinterval(),
-                        os.sched_getaffinity(0) if self.cpu is not None else None)
+                        os.sched_getaffinity(0) if self.cpu is not None else None,
+                        scheduling.timer_slack_ns() if self.timer_slack_ns else None)
+        if self.timer_slack_ns:
+            # The sleep before the spin ends within ~1 us of its time instead of up to the default
+            # 50 us later (a SCHED_FIFO thread has no slack anyway).
+            scheduling.timer_slack_ns(self.timer_slack_ns)
         if self.cpu is not None:
             os.sched_setaffinity(0, {self.cpu})  # this thread only (0: the calling thread)
         # A short GIL switch interval keeps the other threads (emulator) from
@@ -135,6 +141,8 @@ class RealTimeClock:
         sys.setswitchinterval(before[1])
         if before[2] is not None:
             os.sched_setaffinity(0, before[2])
+        if before[3] is not None:
+            scheduling.timer_slack_ns(before[3])
         gc.unfreeze()
 
     def wait(self, k: int) -> float:
