@@ -9,8 +9,9 @@ scheduling delays to read and which tasks ran meanwhile (docs/real-time.md).
 Runs hicdev's admittance session in real time against the emulated rig in its
 own process (as ``hicdev run admittance`` does) and times every cycle's parts:
 the sleep (how late ``time.sleep`` returned), the spin, SYNC, waiting for the
-answers, reading the drivers, the safety check and the admittance, and the
-cycle's end (heartbeat, recorder tick and hand-over). The garbage collector's
+answers (with the recorder's hand-over, which real time does meanwhile),
+reading the drivers, the safety check and the admittance, and the cycle's end
+(heartbeat). The garbage collector's
 passes are timed through ``gc.callbacks``; the controller's heartbeats on the
 wall clock give the longest silence the drives saw; the five longest stalls
 say where they happened. ``--load N`` spins N processes meanwhile (the soak's

@@ -241,6 +241,15 @@ class Session:
         # the wall in real time. Control time lags the wall when a starved loop skips deadlines, so in
         # real time the heartbeat goes by the wall clock (on control time a starved loop fell silent).
         wall = None if self.lockstep else time.monotonic
+        # Real time: the recorder's hand-over (pickling 10 ms of data, 150-200 us here) runs while
+        # the devices answer the next SYNC instead of at the cycle's end (at 2 kHz a cycle's work
+        # then stays within the period); lockstep keeps it at the end, where it always was.
+        last_t: list[float] = []
+        tick_at_end = tick if self.lockstep else None
+
+        def while_answering() -> None:
+            if last_t:
+                tick(last_t[0])
 
         def on_cycle_end(t: float) -> None:
             if self._partial is not None:  # the first cycle ran: the recording takes its name
@@ -249,13 +258,18 @@ class Session:
             if next_beat[0] is None or now >= next_beat[0]:
                 port.send(beat_id, b"\x05")
                 next_beat[0] = now + beat_every
-            if tick is not None:
-                tick(t)
+            if tick_at_end is not None:
+                tick_at_end(t)
+            elif not last_t:
+                last_t.append(t)
+            else:
+                last_t[0] = t
             if on_cycle is not None:
                 on_cycle(t)
 
         self._place_helpers()
-        self.loop = ControlLoop(port, self.rig.devices, self.safety, app, self.clock, on_cycle_end=on_cycle_end)
+        self.loop = ControlLoop(port, self.rig.devices, self.safety, app, self.clock, on_cycle_end=on_cycle_end,
+                                while_answering=while_answering if tick is not None and not self.lockstep else None)
         return self.loop
 
     def helper_pids(self) -> list[int]:

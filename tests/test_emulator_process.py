@@ -267,3 +267,40 @@ def test_an_emulated_emg_board_keeps_the_wrist_rigs_emulators_in_this_process():
         rig.close()
     with pytest.raises(DeviceError, match="emulated EMG board"):
         WristDyadRig(cfg, lockstep=False, emulator_process=True)
+
+
+def test_in_real_time_the_recorders_hand_over_runs_while_the_devices_answer_and_loses_nothing(tmp_path):
+    """The hand-over (pickling 10 ms of data) waits for no answer: in real time it runs between SYNC and the
+    answers, with the last finished cycle's time; in lockstep at the cycle's end, as before."""
+    from hicdev.recording.reader import read_recording
+
+    sess = Session(load_rig(RIG), lockstep=False, seed=1, out=tmp_path / "rt.mcap")
+    try:
+        sess.bring_up()
+        app = sess.admittance_app()
+        app.start()
+        loop = sess.make_loop(app)
+        seen = []
+        inner = sess.recorder.tick
+        port = sess.rig.port
+
+        def tick(t):
+            seen.append((t, loop.t, port.sync_count))
+            inner(t)
+
+        sess.recorder.tick = tick
+        syncs0 = port.sync_count
+        loop = sess.make_loop(app)  # again, with the wrapped tick
+        loop.run(0.3)
+    finally:
+        sess.close()
+    assert len(seen) == 299  # every cycle but the first (nothing finished before it)
+    for i, (t, t_cycle, syncs) in enumerate(seen):
+        assert t == pytest.approx(t_cycle - loop.clock.period)  # the previous cycle's time, during this one
+        assert syncs == syncs0 + i + 2  # this cycle's SYNC has gone out
+    rec = read_recording(tmp_path / "rt.mcap")
+    assert {topic: len(rec.channels[topic]["t"]) for topic in ("/axes", "/force", "/admittance")} == \
+           {"/axes": 300, "/force": 300, "/admittance": 300}
+    with Session(load_rig(RIG), lockstep=True, seed=1) as lock:
+        lock.bring_up()
+        assert lock.make_loop(lock.admittance_app()).while_answering is None

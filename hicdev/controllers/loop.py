@@ -214,13 +214,17 @@ class ControlLoop:
     """Runs cycles of SYNC, read, check, compute, write over one port."""
 
     def __init__(self, port: CyclePort, devices: list, safety, app: CycleApp, clock,
-                 on_cycle_end: Callable[[float], None] | None = None, max_missed: int | None = None):
+                 on_cycle_end: Callable[[float], None] | None = None, max_missed: int | None = None,
+                 while_answering: Callable[[], None] | None = None):
         self.port = port
         self.devices = devices
         self.safety = safety
         self.app = app
         self.clock = clock
         self.on_cycle_end = on_cycle_end
+        # Work that needs no answer, done between SYNC and the answers (the devices take 100+ us to
+        # answer in real time: the recorder's hand-over there costs the cycle nothing).
+        self.while_answering = while_answering
         # Consecutive cycles without an answer before a stop. In lockstep each miss
         # already waited seconds; in real time a GIL hand-off or a VM stall can
         # delay one answer, so allow about 50 ms.
@@ -267,6 +271,8 @@ class ControlLoop:
         """One cycle."""
         self.t = self.t_start + self.clock.wait(self.k)
         self.port.sync()
+        if self.while_answering is not None:
+            self.while_answering()
         answered = self._wait_answers()
         for d in self.devices:
             d.read()

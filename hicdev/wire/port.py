@@ -14,6 +14,7 @@ supervision (heartbeats) runs on the same time as the emulated devices.
 from __future__ import annotations
 
 import collections
+import select
 import time
 from typing import Callable
 
@@ -22,6 +23,7 @@ import can
 from hicdev.wire.frames import data_frame
 
 SYNC_ID = 0x080
+LINKED_WAIT_SLICE = 0.0001  # s: how long a wait sleeps on one channel when the others cannot be selected on
 
 Handler = Callable[[can.Message], None]
 Tap = Callable[[float, int, bytes, bool], None]  # (time, arbitration id, data, received?)
@@ -41,6 +43,7 @@ class CanPort:
         self._read_nowait = getattr(bus, "read_nowait", None) or (lambda: bus.recv(0.0))
         self._early: collections.deque[can.Message] = collections.deque()  # tapped, not yet dispatched
         self._linked: list[CanPort] = []  # other channels of the rig, driven with this one (link())
+        self._fd_list: list[int] | None = None  # every channel's file descriptor, for one wait on all
         self.sync_count = 0           # SYNC frames sent by sync()
         self.last_sync_time = 0.0     # control time of the last one (what a SYNC-answering node sampled)
         self.error_frames = 0         # CAN error frames received (not dispatched, not recorded)
@@ -54,6 +57,7 @@ class CanPort:
         other.now = lambda: self.now()
         other.taps = self.taps
         self._linked.append(other)
+        self._fd_list = None
 
     # -- subscriptions -------------------------------------------------
     def subscribe(self, arb_id: int | None, handler: Handler) -> None:
@@ -165,7 +169,7 @@ class CanPort:
             read = self._read_nowait
             msg = read()
             if msg is None and timeout and not n:
-                msg = self.bus.recv(timeout)
+                msg = self._wait(timeout)
             while msg is not None:
                 self._dispatch(msg)
                 n += 1
@@ -174,6 +178,32 @@ class CanPort:
             for other in self._linked:
                 n += other.poll(0.0)
         return n
+
+    def _wait(self, timeout: float) -> can.Message | None:
+        """Wait up to ``timeout`` for a frame on this channel or a linked one; this channel's frame, if any.
+
+        With linked channels a wait on this bus alone would sleep through their
+        frames (the JR3's answers on its own channel came in at the end of the
+        answer window, 350 us at 2 kHz, whenever they followed the drives').
+        Buses with a file descriptor (SocketCAN, the socket pair) are waited on
+        together; others in slices of ``LINKED_WAIT_SLICE``.
+        """
+        if not self._linked:
+            return self.bus.recv(timeout)
+        fds = self._fds()
+        if fds is None:
+            return self.bus.recv(min(timeout, LINKED_WAIT_SLICE))
+        select.select(fds, (), (), timeout)
+        return self._read_nowait()
+
+    def _fds(self) -> list[int] | None:
+        if self._fd_list is None:
+            try:
+                fds = [p.bus.fileno() for p in (self, *self._linked)]
+            except (NotImplementedError, AttributeError, OSError, ValueError):
+                fds = []
+            self._fd_list = fds if fds and all(isinstance(f, int) and f >= 0 for f in fds) else []
+        return self._fd_list or None
 
     def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:
         """Poll until ``done()`` is true or ``timeout`` wall seconds pass; returns done().

@@ -1,0 +1,76 @@
+"""CanPort with a second CAN channel linked (the JR3 on its own bus): a wait hears both channels."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import can
+
+from hicdev.wire.pair import PairBus, socket_pair
+from hicdev.wire.port import CanPort
+
+
+def _pair(name: str):
+    a, b = socket_pair()
+    return PairBus(a, f"{name} controller"), PairBus(b, f"{name} device")
+
+
+def _send_later(bus, delay: float, arb_id: int) -> threading.Thread:
+    th = threading.Thread(target=lambda: (time.sleep(delay), bus.send(
+        can.Message(arbitration_id=arb_id, data=b"\x01", is_extended_id=False))))
+    th.start()
+    return th
+
+
+def test_a_wait_on_the_drives_channel_wakes_for_a_frame_on_the_linked_sensor_channel():
+    """Found at 2 kHz: the loop waited on the drives' socket alone, so the JR3's answers on its own channel
+    were read only when the 350 us answer window ran out (answers p50 400 us in some sessions, 145 in others)."""
+    drives, drives_dev = _pair("drives")
+    sensor, sensor_dev = _pair("sensor")
+    port, other = CanPort(drives), CanPort(sensor)
+    port.link(other)
+    got = []
+    other.subscribe(0x5A1, got.append)
+    try:
+        th = _send_later(sensor_dev, 0.05, 0x5A1)
+        t0 = time.monotonic()
+        n = 0
+        while not got and time.monotonic() - t0 < 3.0:
+            n += port.poll(2.0)
+        waited = time.monotonic() - t0
+        th.join()
+        assert got and n == 1
+        assert waited < 1.0, f"the frame on the linked channel waited {waited:.2f} s for the drives' channel"
+        # and a frame on the drives' own channel still ends the wait, and is dispatched
+        mine = []
+        port.subscribe(0x181, mine.append)
+        th = _send_later(drives_dev, 0.05, 0x181)
+        t0 = time.monotonic()
+        while not mine and time.monotonic() - t0 < 3.0:
+            port.poll(2.0)
+        th.join()
+        assert mine and time.monotonic() - t0 < 1.0
+    finally:
+        for b in (drives, drives_dev, sensor, sensor_dev):
+            b.shutdown()
+
+
+def test_linked_channels_without_file_descriptors_are_waited_on_in_short_slices():
+    """python-can's virtual bus cannot be selected on: the wait sleeps on the first channel in slices."""
+    ctl = [can.Bus(interface="virtual", channel=f"port-linked-{i}") for i in range(2)]
+    dev = [can.Bus(interface="virtual", channel=f"port-linked-{i}") for i in range(2)]
+    port, other = CanPort(ctl[0]), CanPort(ctl[1])
+    port.link(other)
+    got = []
+    other.subscribe(0x5A1, got.append)
+    try:
+        th = _send_later(dev[1], 0.05, 0x5A1)
+        t0 = time.monotonic()
+        while not got and time.monotonic() - t0 < 3.0:
+            port.poll(2.0)
+        th.join()
+        assert got and time.monotonic() - t0 < 1.0
+    finally:
+        for b in ctl + dev:
+            b.shutdown()
