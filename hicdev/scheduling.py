@@ -98,21 +98,34 @@ class ThreadScheduling:
     slice_ns: int | None
 
 
-def current() -> ThreadScheduling:
+def current() -> ThreadScheduling | None:
+    """The calling thread's scheduling; None where the OS does not say (no sched_getscheduler)."""
+    if not hasattr(os, "sched_getscheduler"):
+        return None
     return ThreadScheduling(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, slice_ns())
 
 
-def restore(before: ThreadScheduling) -> None:
-    """Put the calling thread's scheduling back as ``current()`` found it (best effort: never raises)."""
-    reset = bool(before.policy & getattr(os, "SCHED_RESET_ON_FORK", 0))
-    policy = before.policy & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+def restore(before: ThreadScheduling | None) -> bool:
+    """Put the calling thread's scheduling back as ``current()`` found it; whether it could (never raises).
+
+    Only a privileged thread may clear the reset-on-fork flag that the real-time
+    run set (sched(7)); an ordinary user keeps the flag, which changes nothing
+    for the thread itself, and gets its policy, priority and slice back.
+    """
+    if before is None:
+        return True
+    flag = getattr(os, "SCHED_RESET_ON_FORK", 0)
+    policy = before.policy & ~flag
     runtime = before.slice_ns if policy in FAIR_POLICIES and before.slice_ns else 0
-    if _setattr(policy, before.priority, runtime, reset):
-        return
+    if _setattr(policy, before.priority, runtime, bool(before.policy & flag)):
+        return True
+    if _setattr(policy, before.priority, runtime, True):
+        return True
     try:  # no sched_setattr here: the policy at least
-        os.sched_setscheduler(0, before.policy, os.sched_param(before.priority))
+        os.sched_setscheduler(0, policy | flag, os.sched_param(before.priority))
+        return True
     except (AttributeError, OSError):
-        pass
+        return False
 
 
 def cpu_plan(setting: int | str) -> tuple[int | None, set[int]]:
@@ -143,10 +156,14 @@ def cpu_plan(setting: int | str) -> tuple[int | None, set[int]]:
 def confine(pid: int, cpus: set[int]) -> bool:
     """Every thread of process ``pid`` onto ``cpus`` (new threads inherit it); False if it is gone."""
     try:
-        for tid in os.listdir(f"/proc/{pid}/task"):
-            os.sched_setaffinity(int(tid), cpus)
+        tids = os.listdir(f"/proc/{pid}/task")
     except (FileNotFoundError, ProcessLookupError, PermissionError):
         return False
+    for tid in tids:
+        try:
+            os.sched_setaffinity(int(tid), cpus)
+        except (ProcessLookupError, PermissionError, OSError):
+            pass  # a thread that ended meanwhile; the others are still placed
     return True
 
 

@@ -99,6 +99,14 @@ def test_corked_frames_cross_as_one_packet_in_order_and_read_nowait_keeps_that_o
     ours.send_control(("reply", 2))
     assert theirs.wait_control(1.0) == ("reply", 2)
     assert [theirs.recv(0.0).arbitration_id for _ in range(3)] == [0x181, 0x182, 0x183]
+    # a control message sent while corked follows the frames held before it (wire order)
+    ours.cork()
+    ours.send(burst[0])
+    ours.send_control(("after", 3))
+    ours.send(burst[2])
+    ours.uncork()
+    assert theirs.wait_control(1.0) == ("after", 3)
+    assert [theirs.recv(0.0).arbitration_id for _ in range(2)] == [0x181, 0x183]
     # one held frame goes as a plain frame packet; an empty cork sends nothing
     ours.cork()
     ours.uncork()
@@ -108,6 +116,25 @@ def test_corked_frames_cross_as_one_packet_in_order_and_read_nowait_keeps_that_o
     assert theirs.recv(1.0).arbitration_id == 0x182 and theirs.read_nowait() is None
     ours.shutdown()
     theirs.shutdown()
+
+
+def test_a_corked_burst_is_one_packet_on_the_socket():
+    a, b = socket_pair()
+    ours = PairBus(a, "a")
+    try:
+        ours.cork()
+        for i in range(4):
+            ours.send(can.Message(arbitration_id=0x181 + i, data=b"\x01\x02", is_extended_id=False))
+        ours.uncork()
+        b.settimeout(1.0)
+        pkt = b.recv(4096)
+        assert pkt[0] == 2 and len(pkt) == 1 + 4 * 13  # FRAMES, four 13-byte records
+        b.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            b.recv(4096)
+    finally:
+        ours.shutdown()
+        b.close()
 
 
 def test_a_real_time_session_runs_its_emulators_in_a_child_process_that_ends_with_it(tmp_path):

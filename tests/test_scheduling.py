@@ -147,3 +147,37 @@ def test_control_cpu_none_leaves_placement_to_the_kernel_and_a_cpu_it_may_not_us
     with pytest.raises(ConfigError, match=r"rig.control_cpu = 4096: this process may run on CPUs \["):
         Session(bad, lockstep=False, seed=1)
     Session(bad, lockstep=True, seed=1).close()  # lockstep does not place anything: no error
+
+
+@pytest.mark.skipif(not kernel_has_custom_slices() or os.geteuid() != 0,
+                    reason="drops to an ordinary user from root (CI runs as root); needs Linux >= 6.12")
+def test_an_ordinary_user_gets_the_threads_slice_back_although_only_root_may_clear_reset_on_fork():
+    """Review: restore() asked to clear SCHED_RESET_ON_FORK, which needs CAP_SYS_NICE, and silently failed:
+    the thread kept the run's 0.1 ms slice."""
+    out = in_child("import os\n"
+                   "from hicdev.scheduling import slice_ns\n"
+                   "from hicdev.controllers.loop import RealTimeClock\n"
+                   "os.setgid(65534); os.setuid(65534)  # after the imports: the interpreter may live under /root\n"
+                   "before = slice_ns()\n"
+                   "c = RealTimeClock(0.001)\n"
+                   "c.start(); c.wait(0)\n"
+                   "during = slice_ns()\n"
+                   "c.stop()\n"
+                   "print(before, during, slice_ns())")
+    before, during, after = (int(x) for x in out.split())
+    assert during == MIN_SLICE_NS and before != MIN_SLICE_NS and after == before
+
+
+def test_a_start_that_fails_half_way_gives_back_what_it_had_changed():
+    """Review: the timer slack was set before the CPU mask, and a CPU the thread may not use raised
+    with the slack (and, on a second start, the saved state) lost."""
+    out = in_child("import sys\n"
+                   "from hicdev.scheduling import timer_slack_ns\n"
+                   "from hicdev.controllers.loop import RealTimeClock\n"
+                   "timer_slack_ns(50_000)\n"
+                   "c = RealTimeClock(0.001, cpu=4095)\n"
+                   "try:\n"
+                   "    c.start()\n"
+                   "except OSError:\n"
+                   "    print('refused', timer_slack_ns(), sys.getswitchinterval())\n")
+    assert out == "refused 50000 0.005"

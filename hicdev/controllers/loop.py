@@ -97,9 +97,18 @@ class RealTimeClock:
         Changes the calling thread's scheduling, GIL switch interval and
         collector for the run; :meth:`stop` puts them back.
         """
-        self._before = (scheduling.current(), sys.getswitchinterval(),
-                        os.sched_getaffinity(0) if self.cpu is not None else None,
-                        scheduling.timer_slack_ns() if self.timer_slack_ns else None)
+        if self._before is None:  # started again without a stop: keep what the first start found
+            self._before = (scheduling.current(), sys.getswitchinterval(),
+                            os.sched_getaffinity(0) if self.cpu is not None else None,
+                            scheduling.timer_slack_ns() if self.timer_slack_ns else None)
+        try:
+            self._take_thread()
+        except BaseException:  # half a real-time thread is given back, not kept
+            self.stop()
+            raise
+        self.t0 = time.perf_counter() + self.period - k * self.period
+
+    def _take_thread(self) -> None:
         if self.timer_slack_ns:
             # The sleep before the spin ends within ~1 us of its time instead of up to the default
             # 50 us later (a SCHED_FIFO thread has no slack anyway).
@@ -129,21 +138,28 @@ class RealTimeClock:
             self.scheduling = "fair, 0.1 ms slice" if short_slice() else "fair"
         if self.cpu is not None:
             self.scheduling += f", CPU {self.cpu}"
-        self.t0 = time.perf_counter() + self.period - k * self.period
 
     def stop(self) -> None:
         """The thread as :meth:`start` found it: a later session's children must not inherit the run's
-        short slice or SCHED_FIFO, nor the thread keep them for non-real-time work after it."""
+        short slice or SCHED_FIFO, nor the thread keep them for non-real-time work after it.
+
+        Each part is given back on its own: one that fails (a CPU taken offline meanwhile) neither
+        keeps the others nor hides the loop's own error. Threads the control thread started
+        during the run keep its CPU mask.
+        """
         if self._before is None:
             return
-        before, self._before = self._before, None
-        scheduling.restore(before[0])
-        sys.setswitchinterval(before[1])
-        if before[2] is not None:
-            os.sched_setaffinity(0, before[2])
-        if before[3] is not None:
-            scheduling.timer_slack_ns(before[3])
+        (sched, interval, mask, slack), self._before = self._before, None
         gc.unfreeze()
+        sys.setswitchinterval(interval)
+        scheduling.restore(sched)
+        if slack is not None:
+            scheduling.timer_slack_ns(slack)
+        if mask is not None:
+            try:
+                os.sched_setaffinity(0, mask)
+            except OSError:
+                pass
 
     def wait(self, k: int) -> float:
         deadline = self.t0 + k * self.period

@@ -120,6 +120,12 @@ class FaultyBus:
         self._handler: Callable[[can.Message], None] | None = None
         self.channel_info = getattr(bus, "channel_info", "")
 
+    # The wrapped bus's shortcuts past recv/send would skip the faults: the emulator host and the
+    # port see none here and take the ordinary path (hicdev/emulators/node.py, hicdev/wire/port.py).
+    read_nowait = None
+    cork = None
+    uncork = None
+
     def __getattr__(self, name):  # anything else (channel, state, ...) is the wrapped bus's
         return getattr(self.bus, name)
 

@@ -87,25 +87,36 @@ class PairBus(can.BusABC):
         # Non-blocking for good, waits by select: settimeout() before every read cost an ioctl, and a
         # read with a timeout a poll before the recv (strace: 15 ioctl per real-time cycle).
         sock.setblocking(False)
+        self._rx_poll = select.poll()
+        self._rx_poll.register(sock, select.POLLIN)
+        self._tx_poll = select.poll()
+        self._tx_poll.register(self._tx, select.POLLOUT)
         super().__init__(channel=channel, **kwargs)
 
     # -- packets ---------------------------------------------------------
     def _read(self, timeout: float | None) -> memoryview | None:
         """The next packet, a view of the receive buffer valid until the next read; None on timeout."""
         sock = self._sock
-        try:
+        deadline = None
+        while True:
             try:
                 n = sock.recv_into(self._buf)  # recv(MAX_PACKET) would allocate (and fault in) 1 MiB per frame
+                break
             except BlockingIOError:
-                if timeout is not None and timeout <= 0:
+                pass
+            except OSError as exc:
+                raise PeerGone(f"{self._peer}: the other process is gone ({exc})") from None
+            if timeout is not None and timeout <= 0:
+                return None
+            if timeout is None:
+                wait_ms = None
+            else:
+                now = time.monotonic()
+                deadline = deadline or now + timeout
+                if now >= deadline:
                     return None
-                if not select.select((sock,), (), (), timeout)[0]:
-                    return None
-                n = sock.recv_into(self._buf)
-        except BlockingIOError:
-            return None
-        except OSError as exc:
-            raise PeerGone(f"{self._peer}: the other process is gone ({exc})") from None
+                wait_ms = (deadline - now) * 1000.0
+            self._rx_poll.poll(wait_ms)  # poll, not select: any descriptor number
         if not n:
             raise PeerGone(f"{self._peer}: the other process closed the bus (it exited or was killed)")
         return self._view[:n]
@@ -128,7 +139,7 @@ class PairBus(can.BusABC):
                 raise PeerGone(f"{self._peer}: the other process is gone ({exc})") from None
             now = time.monotonic()
             deadline = deadline or now + SEND_TIMEOUT
-            if now >= deadline or not select.select((), (sock,), (), deadline - now)[1]:
+            if now >= deadline or not self._tx_poll.poll((deadline - now) * 1000.0):
                 raise can.CanOperationError(f"{self._peer}: the other process took no frame for "
                                             f"{SEND_TIMEOUT:g} s (the bus is jammed)")
 
@@ -239,6 +250,9 @@ class PairBus(can.BusABC):
 
     # -- control messages -------------------------------------------------
     def send_control(self, obj: Any) -> None:
+        if self._corked:  # wire order: frames sent before the message go first
+            held, self._corked = self._corked, []
+            self._write(bytes((FRAMES,)) + b"".join(held))
         self._write(bytes((CONTROL,)) + pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
 
     def wait_control(self, timeout: float | None) -> Any:

@@ -43,7 +43,7 @@ class CanPort:
         self._read_nowait = getattr(bus, "read_nowait", None) or (lambda: bus.recv(0.0))
         self._early: collections.deque[can.Message] = collections.deque()  # tapped, not yet dispatched
         self._linked: list[CanPort] = []  # other channels of the rig, driven with this one (link())
-        self._fd_list: list[int] | None = None  # every channel's file descriptor, for one wait on all
+        self._poll = None  # a poll object over every channel's descriptor, for one wait on all (_poller)
         self.sync_count = 0           # SYNC frames sent by sync()
         self.last_sync_time = 0.0     # control time of the last one (what a SYNC-answering node sampled)
         self.error_frames = 0         # CAN error frames received (not dispatched, not recorded)
@@ -57,7 +57,7 @@ class CanPort:
         other.now = lambda: self.now()
         other.taps = self.taps
         self._linked.append(other)
-        self._fd_list = None
+        self._poll = None
 
     # -- subscriptions -------------------------------------------------
     def subscribe(self, arb_id: int | None, handler: Handler) -> None:
@@ -186,24 +186,29 @@ class CanPort:
         frames (the JR3's answers on its own channel came in at the end of the
         answer window, 350 us at 2 kHz, whenever they followed the drives').
         Buses with a file descriptor (SocketCAN, the socket pair) are waited on
-        together; others in slices of ``LINKED_WAIT_SLICE``.
+        together (one poll); others in slices of ``LINKED_WAIT_SLICE``.
         """
         if not self._linked:
             return self.bus.recv(timeout)
-        fds = self._fds()
-        if fds is None:
+        poller = self._poller()
+        if poller is None:
             return self.bus.recv(min(timeout, LINKED_WAIT_SLICE))
-        select.select(fds, (), (), timeout)
+        poller.poll(timeout * 1000.0)
         return self._read_nowait()
 
-    def _fds(self) -> list[int] | None:
-        if self._fd_list is None:
+    def _poller(self):
+        """A poll object over every channel's descriptor, or None if a bus has none (built once)."""
+        if self._poll is None:
             try:
                 fds = [p.bus.fileno() for p in (self, *self._linked)]
             except (NotImplementedError, AttributeError, OSError, ValueError):
                 fds = []
-            self._fd_list = fds if fds and all(isinstance(f, int) and f >= 0 for f in fds) else []
-        return self._fd_list or None
+            self._poll = False
+            if fds and all(isinstance(f, int) and f >= 0 for f in fds):
+                self._poll = select.poll()
+                for fd in fds:
+                    self._poll.register(fd, select.POLLIN)
+        return self._poll or None
 
     def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:
         """Poll until ``done()`` is true or ``timeout`` wall seconds pass; returns done().
