@@ -1,7 +1,7 @@
 """Where a real-time cycle's time goes, and why a late cycle was late (issue 17: the cause of the p99).
 
     .venv/bin/python bench/bench_cycle_phases.py [--seconds 10] [--rig rigs/linear-axes.toml] [--frozen]
-        [--no-record] [--fifo 0] [--no-slice] [--emulator-other] [--pin] [--load N]
+        [--no-record] [--fifo 0] [--no-slice] [--emulator-other] [--unplaced] [--load N]
 
 Under ``perf sched record -- ...`` (then ``perf sched timehist``) the printed pids say whose
 scheduling delays to read and which tasks ran meanwhile (docs/real-time.md).
@@ -16,8 +16,10 @@ passes are timed through ``gc.callbacks``; the controller's heartbeats on the
 wall clock give the longest silence the drives saw; the five longest stalls
 say where they happened. ``--load N`` spins N processes meanwhile (the soak's
 load), ``--no-slice`` runs the clock without its short slice,
-``--emulator-other`` puts the emulator process under SCHED_OTHER, ``--pin``
-puts the controller on the last CPU and its children on the others.
+``--emulator-other`` puts the emulator process under SCHED_OTHER. The session
+places the controller and its children as the rig file says (``control_cpu``,
+by default the controller on the last CPU, its children on the others);
+``--unplaced`` leaves that to the kernel (``control_cpu = "none"``).
 
 Each cycle whose period error is at or beyond the p99 gets one cause, the
 first that holds:
@@ -86,9 +88,12 @@ def run(args) -> dict:
 
 def _run(args) -> dict:
     cfg = load_rig(args.rig)
+    if args.unplaced:
+        cfg = cfg.model_copy(update={"rig": cfg.rig.model_copy(update={"control_cpu": "none"})})
     out = None if args.no_record else os.path.join(tempfile.mkdtemp(), "phases.mcap")
     sess = Session(cfg, lockstep=False, seed=1, out=out, fifo_priority=args.fifo)
-    clock = TimedClock(cfg.period, capacity=int(args.seconds / cfg.period) + 10, fifo_priority=args.fifo)
+    clock = TimedClock(cfg.period, capacity=int(args.seconds / cfg.period) + 10, fifo_priority=args.fifo,
+                       cpu=sess.clock.cpu)  # the session's placement
     sess.clock = clock
     gcs: list[tuple[float, float, int]] = []
     beats: list[float] = []  # wall times the controller's heartbeat was sent
@@ -104,12 +109,6 @@ def _run(args) -> dict:
         if args.emulator_other:
             for tid in os.listdir(f"/proc/{sess.rig.emulator.pid}/task"):
                 os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
-        if args.pin:
-            cpus = sorted(os.sched_getaffinity(0))
-            os.sched_setaffinity(0, {cpus[-1]})
-            for pid in (sess.rig.emulator.pid, sess._file_recorder._proc.pid):
-                for tid in os.listdir(f"/proc/{pid}/task"):
-                    os.sched_setaffinity(int(tid), set(cpus[:-1]))
         pids = {"controller": os.getpid(), "emulator": sess.rig.emulator.pid,
                 "recorder": getattr(getattr(sess._file_recorder, "_proc", None), "pid", None)}
         sess.bring_up()
@@ -223,7 +222,8 @@ def main() -> None:
     ap.add_argument("--fifo", type=int, default=0)
     ap.add_argument("--load", type=int, default=0, help="processes spinning a CPU each meanwhile (as bench_soak.py)")
     ap.add_argument("--no-slice", action="store_true", help="the controller without its short fair slice (before)")
-    ap.add_argument("--pin", action="store_true", help="controller on the last CPU, its children on the others")
+    ap.add_argument("--unplaced", action="store_true", help="control_cpu = 'none': the kernel places the controller "
+                    "and its children (default: the rig file's placement)")
     ap.add_argument("--emulator-other", action="store_true", help="the emulator process under SCHED_OTHER")
     args = ap.parse_args()
     if args.no_slice:
