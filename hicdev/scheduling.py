@@ -135,7 +135,7 @@ def cpu_plan(setting: int | str) -> tuple[int | None, set[int]]:
     on the last CPU this process may use and the session's helpers (emulator
     process, recorder, live view) on the others, when it may use two or more;
     an int names the control thread's CPU; "none" leaves placement to the
-    kernel: (None, set()). Measured (bench/bench_cycle_phases.py --pin,
+    kernel: (None, set()). Measured (bench/bench_cycle_phases.py [--unplaced],
     docs/real-time.md): the emulator process, woken by a SYNC on the
     controller's core, took that core from the controller mid-cycle.
     """
@@ -157,12 +157,12 @@ def confine(pid: int, cpus: set[int]) -> bool:
     """Every thread of process ``pid`` onto ``cpus`` (new threads inherit it); False if it is gone."""
     try:
         tids = os.listdir(f"/proc/{pid}/task")
-    except (FileNotFoundError, ProcessLookupError, PermissionError):
+    except OSError:
         return False
     for tid in tids:
         try:
             os.sched_setaffinity(int(tid), cpus)
-        except (ProcessLookupError, PermissionError, OSError):
+        except OSError:
             pass  # a thread that ended meanwhile; the others are still placed
     return True
 

@@ -244,11 +244,10 @@ class Session:
         # Real time: the recorder's hand-over (pickling 10 ms of data, 150-200 us here) runs while
         # the devices answer the next SYNC instead of at the cycle's end (at 2 kHz a cycle's work
         # then stays within the period); lockstep keeps it at the end, where it always was.
-        last_t: list[float] = []
-        tick_at_end = tick if self.lockstep else None
+        last_t: list[float | None] = [None]  # real time: the last finished cycle's control time
 
         def while_answering() -> None:
-            if last_t:
+            if last_t[0] is not None:
                 tick(last_t[0])
 
         def on_cycle_end(t: float) -> None:
@@ -258,12 +257,9 @@ class Session:
             if next_beat[0] is None or now >= next_beat[0]:
                 port.send(beat_id, b"\x05")
                 next_beat[0] = now + beat_every
-            if tick_at_end is not None:
-                tick_at_end(t)
-            elif not last_t:
-                last_t.append(t)
-            else:
-                last_t[0] = t
+            if self.lockstep and tick is not None:
+                tick(t)
+            last_t[0] = t
             if on_cycle is not None:
                 on_cycle(t)
 

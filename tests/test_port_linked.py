@@ -23,6 +23,15 @@ def _send_later(bus, delay: float, arb_id: int) -> threading.Thread:
     return th
 
 
+def _poll_until(port: CanPort, got: list, limit: float = 3.0) -> tuple[float, int]:
+    """Poll with long timeouts until ``got`` has something; the seconds it took, the frames dispatched."""
+    t0 = time.monotonic()
+    n = 0
+    while not got and time.monotonic() - t0 < limit:
+        n += port.poll(2.0)
+    return time.monotonic() - t0, n
+
+
 def test_a_wait_on_the_drives_channel_wakes_for_a_frame_on_the_linked_sensor_channel():
     """Found at 2 kHz: the loop waited on the drives' socket alone, so the JR3's answers on its own channel
     were read only when the 350 us answer window ran out (answers p50 400 us in some sessions, 145 in others)."""
@@ -34,11 +43,7 @@ def test_a_wait_on_the_drives_channel_wakes_for_a_frame_on_the_linked_sensor_cha
     other.subscribe(0x5A1, got.append)
     try:
         th = _send_later(sensor_dev, 0.05, 0x5A1)
-        t0 = time.monotonic()
-        n = 0
-        while not got and time.monotonic() - t0 < 3.0:
-            n += port.poll(2.0)
-        waited = time.monotonic() - t0
+        waited, n = _poll_until(port, got)
         th.join()
         assert got and n == 1
         assert waited < 1.0, f"the frame on the linked channel waited {waited:.2f} s for the drives' channel"
@@ -46,11 +51,9 @@ def test_a_wait_on_the_drives_channel_wakes_for_a_frame_on_the_linked_sensor_cha
         mine = []
         port.subscribe(0x181, mine.append)
         th = _send_later(drives_dev, 0.05, 0x181)
-        t0 = time.monotonic()
-        while not mine and time.monotonic() - t0 < 3.0:
-            port.poll(2.0)
+        waited, _ = _poll_until(port, mine)
         th.join()
-        assert mine and time.monotonic() - t0 < 1.0
+        assert mine and waited < 1.0
     finally:
         for b in (drives, drives_dev, sensor, sensor_dev):
             b.shutdown()
@@ -66,11 +69,9 @@ def test_linked_channels_without_file_descriptors_are_waited_on_in_short_slices(
     other.subscribe(0x5A1, got.append)
     try:
         th = _send_later(dev[1], 0.05, 0x5A1)
-        t0 = time.monotonic()
-        while not got and time.monotonic() - t0 < 3.0:
-            port.poll(2.0)
+        waited, _ = _poll_until(port, got)
         th.join()
-        assert got and time.monotonic() - t0 < 1.0
+        assert got and waited < 1.0
     finally:
         for b in ctl + dev:
             b.shutdown()

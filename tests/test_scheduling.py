@@ -19,14 +19,18 @@ def kernel_has_custom_slices() -> bool:
     return (major, minor) >= (6, 12)
 
 
+needs_custom_slices = pytest.mark.skipif(
+    not kernel_has_custom_slices(), reason="needs Linux >= 6.12 (custom EEVDF slices); the CI machine has it, and "
+    "elsewhere short_slice() returns False and the clock says 'fair'")
+
+
 def in_child(code: str) -> str:
     """Run ``code`` in a fresh interpreter (the slice would stay on this test process's thread otherwise)."""
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                           timeout=60).stdout.strip()
 
 
-@pytest.mark.skipif(not kernel_has_custom_slices(), reason="needs Linux >= 6.12 (custom EEVDF slices); the CI "
-                    "machine has it, and elsewhere short_slice() returns False and the clock says 'fair'")
+@needs_custom_slices
 def test_the_real_time_clock_gives_its_thread_a_short_slice_and_says_so():
     # A clean start whatever this test process's thread got from earlier tests (a child inherits it):
     # SCHED_OTHER with a 2 ms slice.
@@ -54,8 +58,7 @@ def test_a_thread_under_sched_fifo_keeps_it_and_gets_no_slice():
     assert out == "False True"
 
 
-@pytest.mark.skipif(not kernel_has_custom_slices(), reason="needs Linux >= 6.12 (custom EEVDF slices); the CI "
-                    "machine has it")
+@needs_custom_slices
 def test_the_clock_gives_back_the_threads_scheduling_and_nothing_it_starts_inherits_the_short_slice():
     """Found by bench_realtime: the second real-time run in one process started its recorder with the first
     run's 0.1 ms slice (inherited), and the niced recorder then preempted the controller on every wake-up."""
@@ -84,8 +87,7 @@ def test_the_clock_gives_back_the_threads_scheduling_and_nothing_it_starts_inher
     assert int(slack_during) == 1000 and int(slack_after) == 50_000
 
 
-@pytest.mark.skipif(not kernel_has_custom_slices(), reason="needs Linux >= 6.12 (custom EEVDF slices); the CI "
-                    "machine has it")
+@needs_custom_slices
 def test_a_second_real_time_session_in_one_process_starts_its_recorder_without_the_short_slice():
     out = in_child("import os, tempfile\n"
                    "from hicdev.config import load_rig\n"

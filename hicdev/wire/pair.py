@@ -177,13 +177,17 @@ class PairBus(can.BusABC):
             self._corked = []
 
     def uncork(self) -> None:
-        held, self._corked = self._corked, None
-        if not held:
-            return
-        if len(held) == 1:
-            self._write(bytes((FRAME,)) + held[0])
-        else:
-            self._write(bytes((FRAMES,)) + b"".join(held))
+        try:
+            self._send_held()
+        finally:
+            self._corked = None
+
+    def _send_held(self) -> None:
+        """The records held so far, as one packet (a plain frame packet for one); holding goes on."""
+        held = self._corked
+        if held:
+            self._corked = []
+            self._write(bytes((FRAME if len(held) == 1 else FRAMES,)) + b"".join(held))
 
     # -- python-can ------------------------------------------------------
     def fileno(self) -> int:
@@ -212,13 +216,9 @@ class PairBus(can.BusABC):
             pkt = self._read(left)
             if pkt is None:
                 return None, True
-            if pkt[0] == FRAME:
-                return self._decode(pkt), True
-            if pkt[0] == FRAMES:  # (nothing is pending here: it was returned first)
-                first, *rest = self._decode_many(pkt)
-                self._pending.extend(rest)
-                return first, True
-            self._control(pickle.loads(pkt[1:]))
+            msg = self._frame_of(pkt)
+            if msg is not None:
+                return msg, True
             if left == 0.0:
                 return None, True
 
@@ -235,14 +235,22 @@ class PairBus(can.BusABC):
             pkt = self._read(0.0)
             if pkt is None:
                 return None
-            kind = pkt[0]
-            if kind == FRAME:
-                return self._decode(pkt)
-            if kind == FRAMES:
-                first, *rest = self._decode_many(pkt)
-                self._pending.extend(rest)
-                return first
-            self._control(pickle.loads(pkt[1:]))
+            msg = self._frame_of(pkt)
+            if msg is not None:
+                return msg
+
+    def _frame_of(self, pkt) -> can.Message | None:
+        """A packet read with nothing pending: its (first) frame, the others of a burst queued in order;
+        a control message goes to ``on_control`` (None)."""
+        kind = pkt[0]
+        if kind == FRAME:
+            return self._decode(pkt)
+        if kind == FRAMES:
+            first, *rest = self._decode_many(pkt)
+            self._pending.extend(rest)
+            return first
+        self._control(pickle.loads(pkt[1:]))
+        return None
 
     def _control(self, obj: Any) -> None:
         if self.on_control is not None:
@@ -250,9 +258,7 @@ class PairBus(can.BusABC):
 
     # -- control messages -------------------------------------------------
     def send_control(self, obj: Any) -> None:
-        if self._corked:  # wire order: frames sent before the message go first
-            held, self._corked = self._corked, []
-            self._write(bytes((FRAMES,)) + b"".join(held))
+        self._send_held()  # wire order: frames held before the message go first
         self._write(bytes((CONTROL,)) + pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
 
     def wait_control(self, timeout: float | None) -> Any:
