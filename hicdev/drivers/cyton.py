@@ -85,7 +85,7 @@ class PacketParser:
 
     def feed(self, data: bytes) -> list[Packet]:
         self._buf += data
-        out: list[Packet] = []
+        out: list[bytes] = []  # the frames taken, decoded together at the end (one numpy call per feed)
         buf = self._buf
         i = 0
         while True:
@@ -102,7 +102,7 @@ class PacketParser:
                 if verdict is None:
                     break  # a candidate the next frame must confirm: wait for its bytes
                 if verdict:
-                    out.append(self._packet(buf, i))
+                    out.append(self._frame(buf, i))
                     i += PACKET_LEN
                     self._in_step = True
                     continue
@@ -112,15 +112,15 @@ class PacketParser:
             self.skipped += 1
             i += 1
         del buf[:i]
-        return out
+        return _packets(out)
 
     def flush(self) -> list[Packet]:
         """At the end of the stream: a lone well-formed frame waiting for confirmation is taken."""
         buf = self._buf
         if len(buf) >= PACKET_LEN and buf[0] == HEADER and buf[32] in FOOTERS:
-            p = self._packet(buf, 0)
+            frame = self._frame(buf, 0)
             del buf[:PACKET_LEN]
-            return [p]
+            return _packets([frame])
         return []
 
     def _verdict(self, buf: bytearray, i: int) -> bool | None:
@@ -132,10 +132,18 @@ class PacketParser:
             return None
         return buf[k] == HEADER and buf[k + 32] in FOOTERS
 
-    def _packet(self, buf: bytearray, i: int) -> Packet:
+    def _frame(self, buf: bytearray, i: int) -> bytes:
         frame = bytes(buf[i:i + PACKET_LEN])
         self.last_counter = frame[1]
-        return Packet(frame[1], decode_counts(frame[2:26])[0], frame[26:32], frame[32])
+        return frame
+
+
+def _packets(frames: list[bytes]) -> list[Packet]:
+    """Whole frames -> packets, their channel data decoded in one call."""
+    if not frames:
+        return []
+    counts = decode_counts(b"".join([f[2:26] for f in frames]))
+    return [Packet(f[1], c, f[26:32], f[32]) for f, c in zip(frames, counts)]
 
 
 class _Sequencer:
@@ -410,11 +418,13 @@ class CytonBoard:
             self.lost += lost
             self._event("sample_gap", f"{lost} sample(s) lost before sample {index} (counter {packet.counter})",
                         critical=False, lost=lost, index=index)
-        rails = np.flatnonzero((packet.counts >= COUNT_MAX) | (packet.counts <= COUNT_MIN))
-        for ch in set(rails.tolist()) - self._saturated:
-            self._event("saturation", f"channel {ch + 1} ({self._labels[ch]}) at the ADC rail from sample {index}",
-                        critical=False, channel=ch, index=index)
-        self._saturated = set(rails.tolist())
+        counts = packet.counts.tolist()  # eight ints: Python compares them faster than numpy
+        if self._saturated or max(counts) >= COUNT_MAX or min(counts) <= COUNT_MIN:
+            rails = {ch for ch, c in enumerate(counts) if c >= COUNT_MAX or c <= COUNT_MIN}
+            for ch in sorted(rails - self._saturated):
+                self._event("saturation", f"channel {ch + 1} ({self._labels[ch]}) at the ADC rail from sample "
+                            f"{index}", critical=False, channel=ch, index=index)
+            self._saturated = rails
         return index, packet.counts, now
 
     def _flush_held(self, now: float) -> None:

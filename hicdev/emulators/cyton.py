@@ -63,9 +63,15 @@ MULTI_CHAR_TIMEOUT = b"Timeout processing multi byte message - please send all c
 
 def encode_packet(counter: int, counts: np.ndarray, footer: int = FOOTER, aux: bytes = bytes(6)) -> bytes:
     """One 33-byte stream packet."""
+    return encode_packets([counter], np.asarray(counts)[None, :], footer, aux)[0]
+
+
+def encode_packets(counters, counts: np.ndarray, footer: int = FOOTER, aux: bytes = bytes(6)) -> list[bytes]:
+    """Stream packets of (n, 8) counts, their channel data encoded in one numpy call."""
     c = np.asarray(counts, dtype=np.int64) & 0xFFFFFF
-    data = np.column_stack([(c >> 16) & 0xFF, (c >> 8) & 0xFF, c & 0xFF]).astype(np.uint8).tobytes()
-    return bytes([HEADER, counter & 0xFF]) + data + aux + bytes([footer])
+    data = np.stack([(c >> 16) & 0xFF, (c >> 8) & 0xFF, c & 0xFF], axis=-1).astype(np.uint8).tobytes()
+    tail = aux + bytes([footer])
+    return [bytes([HEADER, int(k) & 0xFF]) + data[24 * j:24 * j + 24] + tail for j, k in enumerate(counters)]
 
 
 def quantize(uv: np.ndarray, gains: np.ndarray) -> np.ndarray:
@@ -331,8 +337,7 @@ class CytonEmulator:
         counters = (self.counter + np.arange(n)) % 256
         damaged = np.zeros(n, bool)
         chunks = []
-        for j in range(n):
-            packet = encode_packet(int(counters[j]), counts[j])
+        for j, packet in enumerate(encode_packets(counters.tolist(), counts)):
             if self.faults.stall:
                 damaged[j] = True
                 continue

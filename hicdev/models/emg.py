@@ -98,6 +98,12 @@ class SurfaceEmgModel:
         self._unit = 1.0 / np.sqrt(np.sum(impulse**2))  # white noise through the band: unit variance
         self._zi = np.zeros((self._sos.shape[0], 2, c.channels))
         self._mains_phase = self._rng.uniform(0, 2 * np.pi, c.channels)
+        self._mains_w = 2 * np.pi * c.mains_hz
+        self._mains_amp = c.mains_uv * np.ones(c.channels)
+        self._channel_gain = np.asarray(c.channel_gain, dtype=float)
+        unique = len(set(c.muscle_channels)) == len(c.muscle_channels)
+        self._muscle_ch = np.array(c.muscle_channels, dtype=np.intp) if unique else None
+        self._mvc = np.asarray(c.mvc_rms_uv[:len(c.muscle_channels)], dtype=float)
         self._wander = np.zeros(c.channels)
         self._wander_alpha = np.exp(-2 * np.pi * 1.0 / c.fs)  # 1 Hz first-order wander
         self._pool = np.zeros((4, 0, c.channels))
@@ -120,15 +126,21 @@ class SurfaceEmgModel:
         n = a.shape[0]
         band, electrode, amplifier, wander = self._noise(n)
         amplitude = np.zeros((n, c.channels))
-        for m, ch in enumerate(c.muscle_channels):
-            amplitude[:, ch] = a[:, m] * c.mvc_rms_uv[m]
-        emg = band * amplitude * np.asarray(c.channel_gain)
+        if self._muscle_ch is not None:
+            amplitude[:, self._muscle_ch] = a[:, :self._muscle_ch.size] * self._mvc
+        else:  # two muscles on one channel: the last one's, as the config lists them
+            for m, ch in enumerate(c.muscle_channels):
+                amplitude[:, ch] = a[:, m] * c.mvc_rms_uv[m]
+        emg = band * amplitude * self._channel_gain
         t = (self.sample + np.arange(n)) / c.fs
-        mains_gain = np.ones(c.channels)
-        for ch in self.loose:
-            emg[:, ch] *= 0.05
-            mains_gain[ch] = 50.0
-        mains = c.mains_uv * mains_gain * np.sin(2 * np.pi * c.mains_hz * t[:, None] + self._mains_phase)
+        mains_amp = self._mains_amp
+        if self.loose:
+            mains_gain = np.ones(c.channels)
+            for ch in self.loose:
+                emg[:, ch] *= 0.05
+                mains_gain[ch] = 50.0
+            mains_amp = c.mains_uv * mains_gain
+        mains = mains_amp * np.sin(self._mains_w * t[:, None] + self._mains_phase)
         uv = emg + c.electrode_noise_uv * electrode + c.amplifier_noise_uv * amplifier + mains
         for ch in self.loose:
             uv[:, ch] += wander[:, ch]
