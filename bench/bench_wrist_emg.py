@@ -4,7 +4,7 @@
     .venv/bin/python bench/bench_wrist_emg.py --real-time 20 [--drift-ppm 50]
 
 Alternates runs of `hicdev run coupling`'s session with the rig file's [emg] (the Cyton emulator on a pty,
-advanced every 10 ms of control time, its samples recorded raw and, at the end, as the envelope) and
+its activations sampled every 10 ms of control time and the emulator advanced every 40 ms, its samples recorded raw and, at the end, as the envelope) and
 without it, recording both; prints wall seconds per simulated second of each and their ratio, per round
 (compare within a round on a loaded machine).
 

@@ -8,8 +8,9 @@ closes it records the processed envelope (:func:`hicdev.analysis.emg.envelope`,
 100 Hz) on :data:`ENVELOPE_TOPIC`.
 
 The clock (docs/emg.md, "The clock"): in lockstep the emulator in this process
-is advanced to each step's control time and the step waits until the driver
-has parsed every byte it wrote, so sample k is at ``t_start + (k + 1) / 250``
+is advanced to the control time of every :data:`EXCHANGE_STEPS`-th step and
+the step waits until the driver has parsed every byte it wrote, so sample k is
+at ``t_start + (k + 1) / 250``
 exactly; in real time the host's monotonic arrival times are fitted by
 :func:`~hicdev.analysis.emg.fit_sample_clock` (the board's start and its
 crystal's drift), refitted every :data:`REFIT_S` (each fit an ``emg.clock``
@@ -26,6 +27,7 @@ safely through the rig's supervisor; resyncs and gaps are recorded.
 
 from __future__ import annotations
 
+import bisect
 import collections
 import dataclasses
 import json
@@ -43,6 +45,10 @@ ENVELOPE_TOPIC = "/emg/envelope"
 CLOCK_EVENT = "emg.clock"
 MUSCLES = ("fcr1", "ecrl1", "fcr2", "ecrl2")  # participant 1 then 2 (handles h1, h2)
 STEP_S = 0.01        # control time between two reads of the board
+# Lockstep with the emulator here: the participants' activations are sampled every step, but the emulator
+# is advanced and the board read only every this many steps. The samples are the same (each is generated
+# from the activations around its own time); a pty exchange costs about as much as the samples it carries.
+EXCHANGE_STEPS = 4
 REFIT_S = 10.0       # real time: the clock is refitted this often ...
 FIT_SAMPLES = 5000   # ... on the latest this many arrivals (20 s; a fit costs milliseconds of the loop)
 FIRST_FIT_S = 1.0    # real time: samples are held until this much stream has arrived, then fitted
@@ -120,10 +126,14 @@ class ParticipantActivations:
     def activation(self, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         with self._lock:
-            if not self._t:
+            if not self._t or not t.size:
                 return np.zeros((t.shape[0], 4))
-            k = max(0, len(self._t) - 64)  # recent history is enough: samples are asked for as they are due
-            ts, rows = np.array(self._t[k:]), np.array(self._rows[k:])
+            # Recent history is enough (samples are asked for as they are due): the last 64 steps at most,
+            # and of those only the ones around t, which give np.interp the same neighbours as all of them.
+            k = max(0, len(self._t) - 64)
+            lo = max(k, bisect.bisect_right(self._t, float(t.min())) - 1)
+            hi = max(lo + 1, bisect.bisect_left(self._t, float(t.max())) + 1)
+            ts, rows = np.array(self._t[lo:hi]), np.array(self._rows[lo:hi])
             if len(self._t) > 4096:
                 del self._t[:-64], self._rows[:-64]
         return np.column_stack([np.interp(t, ts, rows[:, c]) for c in range(4)])
@@ -150,6 +160,7 @@ class WristEmg:
         self.recorder = None
         self._raw_ch = self._env_ch = None
         self._next_step = None
+        self._steps = 0              # lockstep: steps taken, for EXCHANGE_STEPS
         self._pending_events: collections.deque = collections.deque()  # from the board's reader thread
         self._idx: list[np.ndarray] = []
         self._uv: list[np.ndarray] = []
@@ -226,12 +237,17 @@ class WristEmg:
         self._next_step += STEP_S * max(1, int((t - self._next_step) / STEP_S + 1e-9) + 1)
         self.step(t)
 
-    def step(self, t: float) -> None:
+    def step(self, t: float, exchange: bool = False) -> None:
+        """Sample the activations (emulated), take the board's samples and events; ``exchange`` forces the
+        lockstep emulator's exchange on a step that would not make it (the session's last)."""
         self.t = t
         board = self.board
         if self.lockstep:
             if self.emulator is not None:
                 self.activations.sample(t)
+                self._steps += 1
+                if self._steps % EXCHANGE_STEPS and not exchange:
+                    return
                 self.emulator.advance(t)
                 if board.alive:
                     board.wait_stream_bytes(self.emulator.stream_bytes, WAIT_S)
@@ -317,7 +333,7 @@ class WristEmg:
         if self.started:
             if self.board.alive:
                 try:
-                    self.step(self._now())  # the samples up to the session's last cycle
+                    self.step(self._now(), exchange=True)  # the samples up to the session's last cycle
                 except Exception:
                     pass
             try:

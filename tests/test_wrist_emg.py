@@ -20,6 +20,7 @@ from hicdev.coupling_session import run_coupling
 from hicdev.devices import DeviceError
 from hicdev.drivers.cyton import uv_per_count
 from hicdev.recording import read_recording
+from hicdev.wrist_emg import EXCHANGE_STEPS, STEP_S
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG = ROOT / "rigs" / "wrist-dyad.toml"
@@ -90,6 +91,13 @@ def _fault_at(t_fault: float, fault):
     return hook
 
 
+def _sent_before(t_fault: float) -> int:
+    """Samples the lockstep emulator wrote before a fault at the first exchange at or after t_fault (the
+    session starts at 0; an exchange every EXCHANGE_STEPS steps; sample k is due at (k + 1) / 250 s)."""
+    x = EXCHANGE_STEPS * STEP_S
+    return round(250 * (math.ceil(t_fault / x - 1e-9) - 1) * x)
+
+
 def _stopped_safely(rec, kind: str):
     stops = [e for e in rec.events if e["kind"] == "safety.stop"]
     assert len(stops) == 1 and f"emg: {kind}" in stops[0]["message"], stops
@@ -112,11 +120,18 @@ def test_a_stalled_port_stops_the_session_safely_and_keeps_what_came_before(tmp_
     sess = run_coupling(_cfg("virtual:emg-stall"), 3.0, lockstep=True, out=out, on_session=_fault_at(0.6, stall))
     rec = read_recording(out)
     t_stop = _stopped_safely(rec, "stalled")
-    assert 0.59 + 0.5 <= t_stop <= 0.6 + 0.5 + 0.03  # stall_timeout_s of control time after the last byte (0.59)
+    # Lockstep: the emulator writes at every EXCHANGE_STEPS-th step; the last write before the stall (at the
+    # first exchange at or after 0.6 s) carried the samples up to its time, the last byte's time.
+    exchange = EXCHANGE_STEPS * STEP_S
     raw = rec.channels["/emg/raw"]
-    assert len(raw["t"]) == 147 and raw["t"][-1] <= 0.59  # every sample sent before the stall (step 0.59)
+    t_last = raw["t"][-1]
+    assert 0.6 - exchange - 1e-9 < t_last < 0.6
+    assert np.array_equal(raw["index"], np.arange(len(raw["t"])))  # every sample sent before the stall
+    assert len(raw["t"]) == round(t_last * 250) == _sent_before(0.6)
+    # stall_timeout_s (0.5 s) of control time after the last byte, found at the next exchange
+    assert t_last + 0.5 <= t_stop <= t_last + 0.5 + exchange + 0.004
     env = rec.channels["/emg/envelope"]
-    assert env["t"][-1] >= 0.58  # the envelope to the last 100 Hz point inside the samples
+    assert env["t"][-1] >= t_last - 0.01  # the envelope to the last 100 Hz point inside the samples
     assert sess.safety.stopped
 
 
@@ -128,7 +143,7 @@ def test_a_closed_pty_stops_the_session_safely_and_keeps_what_came_before(tmp_pa
     t_stop = _stopped_safely(rec, "port_closed")
     assert t_stop <= 0.65
     raw = rec.channels["/emg/raw"]
-    assert len(raw["t"]) >= 147 and np.array_equal(raw["index"], np.arange(len(raw["t"])))
+    assert len(raw["t"]) >= _sent_before(0.6) and np.array_equal(raw["index"], np.arange(len(raw["t"])))
     assert "/emg/envelope" in rec.channels and sess.safety.stopped
 
 
@@ -143,7 +158,8 @@ def test_a_wrong_baud_rate_mid_session_is_garbled_bytes_and_stops_the_session_sa
     t_stop = _stopped_safely(rec, "garbled")
     assert t_stop <= 0.6 + 0.5 + 0.05
     raw = rec.channels["/emg/raw"]
-    assert np.all(np.diff(raw["index"]) >= 1) and np.allclose(raw["t"][:147], (np.arange(147) + 1) / 250)
+    n = _sent_before(0.6)
+    assert np.all(np.diff(raw["index"]) >= 1) and np.allclose(raw["t"][:n], (np.arange(n) + 1) / 250)
 
 
 def test_a_wrong_baud_rate_at_bring_up_is_one_line_and_nothing_is_enabled(tmp_path):
@@ -174,3 +190,37 @@ def test_corrupt_bytes_resynchronise_and_the_session_goes_on(tmp_path):
     # every sample's time is its index's, gaps included
     assert np.allclose(raw["t"], (raw["index"] + 1) / 250.0, rtol=0, atol=1e-9)
     assert len(raw["t"]) >= 0.9 * 499
+
+
+def test_lockstep_exchanges_every_few_steps_give_the_samples_of_an_exchange_every_step(tmp_path, monkeypatch):
+    """EXCHANGE_STEPS only batches the pty exchange: with wrist-model participants (activations that
+    change every step) the recorded samples are those of an exchange at every step, bit for bit."""
+    import hicdev.wrist_emg as wrist_emg
+    from hicdev.models.passive_wrist import PassiveWrist
+
+    class Contracting(PassiveWrist):
+        """A passive hand whose FCR and ECRL activations (N m) change with every cycle."""
+
+        def step(self, t, dt, angle, velocity, coupling_torque, target):
+            self.t = t
+            return super().step(t, dt, angle, velocity, coupling_torque, target)
+
+        def ground_truth(self):
+            t = getattr(self, "t", 0.0)
+            return {**super().ground_truth(), "a_fcr": 4.0 + 3.0 * math.sin(7.0 * t), "a_ecrl": 2.0 + t}
+
+    def samples(steps: int, name: str):
+        monkeypatch.setattr(wrist_emg, "EXCHANGE_STEPS", steps)
+        cfg, out, acts = _cfg(f"virtual:emg-x{steps}"), tmp_path / f"{name}.mcap", []
+        run_coupling(cfg, 1.5, lockstep=True, out=out, participants=[Contracting(), Contracting(push=0.5)],
+                     on_session=lambda sess: acts.append(sess.rig.emg.activations))
+        rows = np.array(acts[0]._rows)
+        return read_recording(out).channels["/emg/raw"], rows
+
+    every, rows1 = samples(1, "every")
+    batched, rows4 = samples(EXCHANGE_STEPS, "batched")
+    assert EXCHANGE_STEPS > 1 and np.ptp(rows1[:, 0]) > 0  # the activations changed during the run
+    assert np.array_equal(rows1, rows4)
+    assert len(every["t"]) == len(batched["t"]) == 374  # samples 0..373 are due by t = 1.499 s
+    for key in every:
+        assert np.array_equal(every[key], batched[key]), key
