@@ -9,6 +9,7 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 
 import canopen
@@ -364,6 +365,67 @@ def test_following_error_emcy_reaches_event_sink(wire):
     assert b.drv.state in ("FAULT", "FAULT REACTION ACTIVE")
     assert b.drv.latched_faults() & 0x200
     assert b.sdo.read(0x1001) & 0x01
+
+
+@pytest.mark.parametrize("decel", [10.0, 20.0])
+def test_a_tracking_error_brakes_on_the_velocity_loop_at_0x2102_then_faults(wire, decel):
+    """CML: "A tracking error causes the amplifier to abort any move in progress, and attempt to bring the
+    motor to a stop using its velocity loop" (Amp.cpp, Amp::SetPositionErrorWindow) at the emergency-stop
+    deceleration 0x2102 in 1000 counts/s^2 (CML_AmpStruct.h VelLoopConfig::estopDec; AmpParam.cpp
+    Amp::GetVelLoopConfig). The driver sets it to the rig's quick-stop deceleration."""
+    b = Bench(wire, following_error_m=0.001, quick_stop_decel=decel)
+    b.up()
+    assert b.sdo.read(0x2102) == round(decel * 1e6 / 1000)  # 1 um counts
+    b.node.cart.velocity = 0.3
+    x = b.drv.position
+    for _ in range(20):  # move with the cart so the drive is tracking at 0.3 m/s
+        x += 0.3e-3
+        b.drv.set_target(x)
+        b.cycle()
+    b.drv.set_target(x + 0.05)  # a 50 mm jump: the position error passes 0x2120 at once
+    speeds, states = [], []
+    for _ in range(60):
+        b.cycle()
+        speeds.append(b.node.cart.velocity)
+        states.append(b.node.state)
+        if states[-1] == "FAULT":
+            break
+    braking = np.array([v for v, st in zip(speeds, states) if st == "FAULT REACTION ACTIVE"])
+    assert states[-1] == "FAULT" and abs(speeds[-1]) < 0.01  # stopped, then the motor off
+    # the ramp between 80 % and 20 % of the speed at the fault, fitted per 1 ms cycle
+    v0 = braking[0]
+    mid = np.flatnonzero((braking < 0.8 * v0) & (braking > 0.2 * v0))
+    rate = -np.polyfit(mid * 1e-3, braking[mid], 1)[0]
+    assert rate == pytest.approx(decel, rel=0.1)
+    assert len(braking) * 1e-3 <= v0 / decel + 0.012  # the velocity loop's lag and settling: ~10 ms
+    b.settle()
+    b.port.poll(0.0)
+    emcy = kinds(b.events, "emcy")
+    assert emcy and emcy[0].data["code"] == 0x8611
+    assert b.drv.latched_faults() & 0x200
+
+
+def test_a_tracking_error_at_0x2102_zero_brakes_at_the_force_limit(wire):
+    """0x2102 = 0: "the deceleration is unlimited" (CML VelLoopConfig::estopDec): the amplifier's force
+    limit is what brakes (300 N on 8 kg here, about 37 m/s^2)."""
+    b = Bench(wire, following_error_m=0.001)
+    b.up()
+    b.sdo.write(0x2102, 0, 0)
+    b.node.cart.velocity = 0.3
+    x = b.drv.position
+    for _ in range(20):
+        x += 0.3e-3
+        b.drv.set_target(x)
+        b.cycle()
+    b.drv.set_target(x + 0.05)
+    braking = []
+    while b.node.state != "FAULT" and len(braking) < 40:
+        b.cycle()
+        if b.node.state == "FAULT REACTION ACTIVE":
+            braking.append(b.node.cart.velocity)
+    assert b.node.state == "FAULT" and abs(b.node.cart.velocity) < 0.01
+    limit = b.node.cart.force_limit / b.node.cart.mass  # 37.5 m/s^2
+    assert (braking[1] - braking[4]) / 3e-3 == pytest.approx(limit, rel=0.1)  # at the force limit
 
 
 @pytest.mark.parametrize("payload", [b"", b"\x00", b"\x00\x00", b"\x10\x23\x01"])

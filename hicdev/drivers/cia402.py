@@ -88,7 +88,9 @@ class CiA402Drive(CanopenNode):
     switch on disabled); ``quick_stop_decel`` (m/s^2) to the ramp that option
     uses (CiA 402: 0x6085 quick-stop deceleration for 2 and 6, 0x6084 profile
     deceleration for 1 and 5; 0x6085 is always written), in Copley's units
-    (:mod:`hicdev.specs.copley_units`).
+    (:mod:`hicdev.specs.copley_units`), and to 0x2102, the deceleration at which
+    the drive's velocity loop stops the motor after a tracking error (0 there
+    would mean unlimited: the force limit).
     """
 
     # Every object this driver touches and how: the EDS test checks these against the EDS,
@@ -98,6 +100,7 @@ class CiA402Drive(CanopenNode):
         (0x6064, 0): "r",
         (0x2300, 0): "w", (0x6060, 0): "w", (0x1006, 0): "w", (0x1017, 0): "w", (0x605A, 0): "w",
         (0x2120, 0): "w", (0x6065, 0): "w", (0x6084, 0): "w", (0x6085, 0): "w", (0x607A, 0): "w",
+        (0x2102, 0): "w",
         (0x6040, 0): "w",
         (0x607D, 1): "w", (0x607D, 2): "w",
         (0x1016, 1): "w",
@@ -208,6 +211,10 @@ class CiA402Drive(CanopenNode):
         self._write(0x6085, 0, decel)
         if self.quick_stop_option in (1, 5):  # these ramp on the profile deceleration (CiA 402)
             self._write(0x6084, 0, decel)
+        # CML (Amp.cpp, SetPositionErrorWindow; CML_AmpStruct.h, VelLoopConfig::estopDec): after a tracking
+        # error the velocity loop stops the motor at 0x2102, where 0 is unlimited: the same ramp as a quick stop.
+        cpm = abs(self.counts_per_m)
+        self._write(0x2102, 0, max(1, min(0x7FFFFFFF, to_drive("vloop_acceleration", self.quick_stop_decel, cpm))))
         if self.position_limits is not None:
             lo, hi = sorted(round(x * self.counts_per_m) for x in self.position_limits)
             self._write(0x607D, 1, lo)

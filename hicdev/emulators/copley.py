@@ -11,7 +11,8 @@ the node does, as a real Copley drive does it:
 - cyclic synchronous position (mode 8): the target latched at SYNC, linearly
   interpolated by a 4 kHz PD loop with the set-point difference as velocity
   feed-forward; quick stop per 0x605A; following-error and I2t faults with
-  EMCY and Copley's latched fault bits (0x2183).
+  EMCY and Copley's latched fault bits (0x2183). A tracking error brakes on the
+  velocity loop at 0x2102 before the motor goes off (CML; see ``_fault``).
 
 Units on the wire are the drive's (:mod:`hicdev.specs.copley_units`, from
 Copley's CML): positions in encoder counts, velocity in 0.1 counts/s,
@@ -116,7 +117,7 @@ class CopleyDriveNode(CanopenSlave):
             (0x6040, 0): self._on_controlword, (0x607A, 0): self._set_rx_target,
             (0x6060, 0): self._set_mode, (0x2300, 0): self._set_desired_state,
             (0x2120, 0): self._cfg_changed, (0x6065, 0): self._cfg_changed, (0x605A, 0): self._cfg_changed,
-            (0x6085, 0): self._cfg_changed,
+            (0x6085, 0): self._cfg_changed, (0x2102, 0): self._cfg_changed,
             (0x6084, 0): self._cfg_changed,
             (0x607D, 1): self._cfg_changed, (0x607D, 2): self._cfg_changed,
         }
@@ -145,12 +146,14 @@ class CopleyDriveNode(CanopenSlave):
         self._latched = 0
         self._current = 0
         self._state = NOT_READY
-        self._motor = 0          # 0 off (coast), 1 track the interpolated target, 2 quick-stop ramp
+        self._motor = 0          # 0 off (coast), 1 track the interpolated target, 2 quick-stop ramp,
+        #                          3 the velocity loop's stop after a tracking error
         self._sat_time = 0.0
         self._limit_active = False
         x = self.cart.position
         self._demand = self._x_prev = self._x_target = x
         self._ramp_v = self._ramp_a = 0.0
+        self._stop_v = 0.0
         self._cfg_changed(None)
         self._update_feedback()
         self._go(SWITCH_ON_DISABLED)  # automatic transition 1
@@ -164,6 +167,8 @@ class CopleyDriveNode(CanopenSlave):
         cpm, full = abs(self._cpm), self.cart.force_limit / self.cart.mass
         self._qs_decel = from_drive("acceleration", self._value(0x6085), cpm) or full
         self._profile_decel = from_drive("acceleration", self._value(0x6084), cpm) or full
+        # 0x2102 = 0: "the deceleration is unlimited" (CML VelLoopConfig::estopDec): the force limit brakes
+        self._estop_decel = from_drive("vloop_acceleration", self._value(0x2102), cpm) or math.inf
         self._limit_lo, self._limit_hi = self._value(0x607D, 1), self._value(0x607D, 2)
 
     def _set_desired_state(self, value) -> None:
@@ -270,9 +275,18 @@ class CopleyDriveNode(CanopenSlave):
         self._latched |= bit
         self.emcy.fault_register |= reg | ERR_GENERIC
         self.emcy.update_register()
-        self._go(FAULT_REACTION)  # the reaction is "motor off": done at once
+        braking = code == 0x8611 and self._motor != 0 and abs(self.cart.velocity) >= STANDSTILL
+        self._go(FAULT_REACTION)
         self.emcy.send(code)
-        self._go(FAULT)
+        if braking:
+            # CML (Amp.cpp, Amp::SetPositionErrorWindow): "A tracking error causes the amplifier to abort
+            # any move in progress, and attempt to bring the motor to a stop using its velocity loop",
+            # at 0x2102 (CML_AmpStruct.h, VelLoopConfig::estopDec). Then FAULT, motor off: assumed (CiA 402
+            # transition 14 at the end of the fault reaction).
+            self._stop_v = self.cart.velocity
+            self._motor = 3
+            return
+        self._go(FAULT)  # any other fault: the reaction is "motor off", done at once
 
     def inject_fault(self, code: int) -> None:
         """Test hook for tests of fault handling: raise the fault with EMCY ``code`` now."""
@@ -349,8 +363,10 @@ class CopleyDriveNode(CanopenSlave):
             self._demand = cart.position
         elif motor == 1:
             self._track(n, h, dt, cart, fext)
-        else:
+        elif motor == 2:
             self._ramp(n, h, cart, fext)
+        else:
+            self._velocity_stop(n, h, cart, fext)
         self._update_feedback()
 
     def _track(self, n: int, h: float, dt: float, cart: CartAxis, fext: float) -> None:
@@ -404,6 +420,21 @@ class CopleyDriveNode(CanopenSlave):
             else:
                 self._x_prev = x
                 self._motor = 1  # hold the stop position, stay in quick stop active
+
+    def _velocity_stop(self, n: int, h: float, cart: CartAxis, fext: float) -> None:
+        """The velocity loop alone: its command ramps to zero at 0x2102; the PD loop's damping gain
+        stands for the velocity loop's gain (assumed)."""
+        a, kv, v_cmd = self._estop_decel, self.kd, self._stop_v
+        for _ in range(n):
+            if v_cmd > 0.0:
+                v_cmd = max(0.0, v_cmd - a * h)
+            elif v_cmd < 0.0:
+                v_cmd = min(0.0, v_cmd + a * h)
+            cart.step(h, kv * (v_cmd - cart.velocity), fext)
+        self._stop_v = v_cmd
+        self._demand = cart.position  # no position loop: no position error
+        if v_cmd == 0.0 and abs(cart.velocity) < STANDSTILL:
+            self._go(FAULT)
 
     def _update_feedback(self) -> None:
         cpm = self._cpm
