@@ -51,6 +51,7 @@ def standard_od() -> ObjectDictionary:
         _var("Communication cycle period", 0x1006, 0, dt.UNSIGNED32, "rw", 0),
         _var("Manufacturer device name", 0x1008, 0, dt.VISIBLE_STRING, "const", NAME),
         _var("Producer heartbeat time", 0x1017, 0, dt.UNSIGNED16, "rw", 50),
+        _var("Velocity loop emergency stop deceleration (Copley, CML)", 0x2102, 0, dt.UNSIGNED32, "rw", 0),
         _var("Position error window (Copley, CML)", 0x2120, 0, dt.UNSIGNED32, "rw", 0),  # manufacturer object
         _var("Desired state (Copley, CML)", 0x2300, 0, dt.INTEGER16, "rw", 0),  # manufacturer object
         _var("Controlword", 0x6040, 0, dt.UNSIGNED16, "rw", 0, True),
@@ -159,6 +160,7 @@ def test_driver_configures_an_independent_slave_and_maps_its_pdos(slave):
 
     assert (raw(0x2300), raw(0x6060), raw(0x6061), raw(0x1006), raw(0x1017)) == (30, 8, 8, 1000, 20)
     assert (raw(0x605A), raw(0x2120), raw(0x6065), raw(0x6085)) == (2, 10_000, 5_000, 2_000_000)  # counts; 10 counts/s^2
+    assert raw(0x2102) == 20_000  # the same 20 m/s^2 in the velocity loop's 1000 counts/s^2 (CML AmpParam.cpp)
     # The CiA 301 mapping procedure, read back from the slave's dictionary.
     assert [raw(0x1600, k) for k in range(3)] == [2, 0x60400010, 0x607A0020]
     assert [raw(0x1A00, k) for k in range(3)] == [2, 0x60410010, 0x60640020]
