@@ -23,6 +23,7 @@ delay the controller's deadline. The child is an ordinary :class:`EmulatedRig`
 from __future__ import annotations
 
 import functools
+import gc
 import os
 import pickle
 import resource
@@ -290,6 +291,12 @@ def _child(can_fd: int, link_fd: int, sensor_fd: int | None = None) -> int:
     except Exception as exc:
         bus.send_control(("error", f"{type(exc).__name__}: {exc}"))
         return 1
+    # Everything built so far (the rig's nodes, object dictionaries, models, the imported modules) lives
+    # as long as the process: out of the collector with it. Measured (a chapter-4 protocol in real time,
+    # the arm's reach plans allocating): a full collection walking that heap held the serving thread for
+    # 54 ms, and 50 cycles without an answer stop the session. The controller's loop does the same.
+    gc.collect()
+    gc.freeze()
     p = getattr(emu.sim, "participant", None)
     listener = None
     if p is not None:  # the linear axes' participant takes a protocol's instructions over the link
@@ -298,7 +305,8 @@ def _child(can_fd: int, link_fd: int, sensor_fd: int | None = None) -> int:
     else:
         link.close()
     bus.on_control = _Server(emu, bus)
-    bus.send_control(("ready", {"pid": os.getpid(), "participant": None if p is None else type(p).__name__}))
+    bus.send_control(("ready", {"pid": os.getpid(), "participant": None if p is None else type(p).__name__,
+                                "gc_frozen": gc.get_freeze_count()}))
     if own_bus:
         _serve_control(emu, bus)
         error = emu.host.error

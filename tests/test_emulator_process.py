@@ -152,6 +152,29 @@ def test_a_real_time_session_runs_its_emulators_in_a_child_process_that_ends_wit
     assert sess.loop.stats.cycles == 200
 
 
+def test_the_child_keeps_its_long_lived_objects_out_of_the_collector():
+    """A full collection of the child's whole heap held its serving thread for 54 ms (a chapter-4 protocol
+    in real time: the session stopped on no_answer at the second trial's reach); frozen, no collection
+    walks it."""
+    proc = EmulatorProcess(load_rig(ARM_RIG), lockstep=False)
+    try:
+        assert proc.info["gc_frozen"] > 50_000  # the modules, dictionaries and models built at its start
+    finally:
+        proc.close()
+
+
+def test_a_dynamic_protocol_runs_in_real_time_on_the_emulated_arm_rig(tmp_path):
+    """The packaged dynamic protocol's first trials on the wall clock, emulators in their own process
+    (seed 0: on main before the child froze its heap, a 54 ms collection in the child stopped this run at
+    the second trial's go cue, 4 times in 5)."""
+    from hicdev.experiment.engine import run_protocol
+
+    run = run_protocol(ROOT / "protocols" / "dynamic_reaching.toml", load_rig(ARM_RIG), lockstep=False, seed=0,
+                       out=tmp_path / "dyn.mcap", max_trials=3)
+    assert run.app.summary()["completed"] == 3
+    assert not run.session.safety.stopped
+
+
 def test_the_emulator_process_exits_when_its_controller_is_killed(tmp_path):
     code = ("import sys, time\n"
             "from hicdev.config import load_rig\n"
