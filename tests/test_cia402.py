@@ -405,6 +405,32 @@ def test_a_tracking_error_brakes_on_the_velocity_loop_at_0x2102_then_faults(wire
     assert b.drv.latched_faults() & 0x200
 
 
+def test_a_tracking_error_against_a_steady_push_still_ends_in_fault(wire):
+    """A hand pushing on: the emulated velocity loop (a P loop, assumed) lets the cart creep at push / gain,
+    so the reaction ends VELOCITY_STOP_SETTLE after the command reached zero instead of running forever."""
+    from hicdev.emulators.copley import STANDSTILL, VELOCITY_STOP_SETTLE
+
+    b = Bench(wire, following_error_m=0.001, quick_stop_decel=20.0)
+    b.up()
+    b.node.cart.velocity = 0.3
+    x = b.drv.position
+    for _ in range(20):
+        x += 0.3e-3
+        b.drv.set_target(x)
+        b.cycle()
+    b.node.external_force = 30.0  # N along the motion: creeps at 30 / kd, above STANDSTILL
+    assert 30.0 / b.node.kd > STANDSTILL
+    b.drv.set_target(x + 0.05)
+    reaction = 0
+    for _ in range(400):
+        b.cycle()
+        reaction += b.node.state == "FAULT REACTION ACTIVE"
+        if b.node.state == "FAULT":
+            break
+    assert b.node.state == "FAULT"
+    assert 0.3 / 20.0 + VELOCITY_STOP_SETTLE - 0.005 <= reaction * 1e-3 <= 0.3 / 20.0 + VELOCITY_STOP_SETTLE + 0.01
+
+
 def test_a_tracking_error_at_0x2102_zero_brakes_at_the_force_limit(wire):
     """0x2102 = 0: "the deceleration is unlimited" (CML VelLoopConfig::estopDec): the amplifier's force
     limit is what brakes (300 N on 8 kg here, about 37 m/s^2)."""

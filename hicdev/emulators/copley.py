@@ -69,6 +69,7 @@ FAULTS: dict[int, tuple[int, int, str]] = {
 }
 OVERCURRENT_TIME = 0.050  # s at the force limit before the I2t fault
 STANDSTILL = 0.002  # m/s: a quick-stop ramp ends when the cart is this slow
+VELOCITY_STOP_SETTLE = 0.1  # s at zero command before a tracking error's velocity-loop stop ends anyway (assumed)
 
 _MANUFACTURER = struct.Struct("<L1x")  # EMCY bytes 3-7: Copley latched faults (0x2183), pad
 
@@ -153,7 +154,7 @@ class CopleyDriveNode(CanopenSlave):
         x = self.cart.position
         self._demand = self._x_prev = self._x_target = x
         self._ramp_v = self._ramp_a = 0.0
-        self._stop_v = 0.0
+        self._stop_v = self._stop_settle = 0.0
         self._cfg_changed(None)
         self._update_feedback()
         self._go(SWITCH_ON_DISABLED)  # automatic transition 1
@@ -283,7 +284,7 @@ class CopleyDriveNode(CanopenSlave):
             # any move in progress, and attempt to bring the motor to a stop using its velocity loop",
             # at 0x2102 (CML_AmpStruct.h, VelLoopConfig::estopDec). Then FAULT, motor off: assumed (CiA 402
             # transition 14 at the end of the fault reaction).
-            self._stop_v = self.cart.velocity
+            self._stop_v, self._stop_settle = self.cart.velocity, 0.0
             self._motor = 3
             return
         self._go(FAULT)  # any other fault: the reaction is "motor off", done at once
@@ -422,18 +423,22 @@ class CopleyDriveNode(CanopenSlave):
                 self._motor = 1  # hold the stop position, stay in quick stop active
 
     def _velocity_stop(self, n: int, h: float, cart: CartAxis, fext: float) -> None:
-        """The velocity loop alone: its command ramps to zero at 0x2102; the PD loop's damping gain
-        stands for the velocity loop's gain (assumed)."""
-        a, kv, v_cmd = self._estop_decel, self.kd, self._stop_v
+        """The velocity loop alone: its command ramps to zero at 0x2102; the PD loop's damping gain stands
+        for the velocity loop's gain (assumed). The reaction ends at standstill, or (assumed) VELOCITY_STOP_SETTLE
+        after the command reached zero: this P loop lets a steady push creep the cart, where the drive's PI loop
+        would hold it."""
+        a, kv, v_cmd, settle = self._estop_decel, self.kd, self._stop_v, self._stop_settle
         for _ in range(n):
             if v_cmd > 0.0:
                 v_cmd = max(0.0, v_cmd - a * h)
             elif v_cmd < 0.0:
                 v_cmd = min(0.0, v_cmd + a * h)
+            else:
+                settle += h
             cart.step(h, kv * (v_cmd - cart.velocity), fext)
-        self._stop_v = v_cmd
+        self._stop_v, self._stop_settle = v_cmd, settle
         self._demand = cart.position  # no position loop: no position error
-        if v_cmd == 0.0 and abs(cart.velocity) < STANDSTILL:
+        if v_cmd == 0.0 and (abs(cart.velocity) < STANDSTILL or settle >= VELOCITY_STOP_SETTLE):
             self._go(FAULT)
 
     def _update_feedback(self) -> None:
