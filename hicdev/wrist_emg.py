@@ -49,6 +49,7 @@ STEP_S = 0.01        # control time between two reads of the board
 # is advanced and the board read only every this many steps. The samples are the same (each is generated
 # from the activations around its own time); a pty exchange costs about as much as the samples it carries.
 EXCHANGE_STEPS = 4
+HISTORY_STEPS = max(64, 4 * EXCHANGE_STEPS)  # activation samples kept for the emulator: several exchanges' worth
 REFIT_S = 10.0       # real time: the clock is refitted this often ...
 FIT_SAMPLES = 5000   # ... on the latest this many arrivals (20 s; a fit costs milliseconds of the loop)
 FIRST_FIT_S = 1.0    # real time: samples are held until this much stream has arrived, then fitted
@@ -128,14 +129,14 @@ class ParticipantActivations:
         with self._lock:
             if not self._t or not t.size:
                 return np.zeros((t.shape[0], 4))
-            # Recent history is enough (samples are asked for as they are due): the last 64 steps at most,
-            # and of those only the ones around t, which give np.interp the same neighbours as all of them.
-            k = max(0, len(self._t) - 64)
+            # Recent history is enough (samples are asked for as they are due): the last HISTORY_STEPS steps
+            # at most, and of those only the ones around t, which give np.interp the same neighbours as all.
+            k = max(0, len(self._t) - HISTORY_STEPS)
             lo = max(k, bisect.bisect_right(self._t, float(t.min())) - 1)
             hi = max(lo + 1, bisect.bisect_left(self._t, float(t.max())) + 1)
             ts, rows = np.array(self._t[lo:hi]), np.array(self._rows[lo:hi])
             if len(self._t) > 4096:
-                del self._t[:-64], self._rows[:-64]
+                del self._t[:-HISTORY_STEPS], self._rows[:-HISTORY_STEPS]
         return np.column_stack([np.interp(t, ts, rows[:, c]) for c in range(4)])
 
 

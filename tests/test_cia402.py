@@ -431,6 +431,47 @@ def test_a_tracking_error_against_a_steady_push_still_ends_in_fault(wire):
     assert 0.3 / 20.0 + VELOCITY_STOP_SETTLE - 0.005 <= reaction * 1e-3 <= 0.3 / 20.0 + VELOCITY_STOP_SETTLE + 0.01
 
 
+def _braking_after_a_tracking_error(wire, **kw) -> "Bench":
+    b = Bench(wire, following_error_m=0.001, quick_stop_decel=10.0, **kw)
+    b.up()
+    b.node.cart.velocity = 0.3
+    x = b.drv.position
+    for _ in range(20):
+        x += 0.3e-3
+        b.drv.set_target(x)
+        b.cycle()
+    b.drv.set_target(x + 0.05)
+    for _ in range(5):
+        b.cycle()
+        if b.node.state == "FAULT REACTION ACTIVE":
+            return b
+    raise AssertionError(f"no fault reaction: {b.node.state}")
+
+
+def test_another_fault_during_the_velocity_loop_stop_turns_the_motor_off_at_once(wire):
+    """A short circuit while the drive brakes after a tracking error is latched, sent and ends the braking."""
+    b = _braking_after_a_tracking_error(wire)
+    b.node.inject_fault(0x2320)
+    assert b.node.state == "FAULT" and b.node.latched_faults & 0x204 == 0x204
+    b.settle()
+    b.port.poll(0.0)
+    assert [e.data["code"] for e in kinds(b.events, "emcy")] == [0x8611, 0x2320]
+
+
+def test_a_fault_reset_waits_for_the_fault_reaction_to_end(wire):
+    """CiA 402: the controlword, a reset's edge included, is ignored in FAULT REACTION ACTIVE. With no SYNC
+    the emulated drive does not advance, so the reaction cannot end: a clear error; once it has, the reset."""
+    b = _braking_after_a_tracking_error(wire, state_timeout=0.2)
+    with pytest.raises(DeviceError, match="still in FAULT REACTION ACTIVE"):
+        b.drv.fault_reset()
+    while b.node.state != "FAULT":
+        b.cycle()
+    b.drv.fault_reset()
+    assert b.node.state == "SWITCH ON DISABLED"
+    b.drv.enable()
+    assert b.drv.state == "OPERATION ENABLED"
+
+
 def test_a_tracking_error_at_0x2102_zero_brakes_at_the_force_limit(wire):
     """0x2102 = 0: "the deceleration is unlimited" (CML VelLoopConfig::estopDec): the amplifier's force
     limit is what brakes (300 N on 8 kg here, about 37 m/s^2)."""

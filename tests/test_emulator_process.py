@@ -164,14 +164,15 @@ def test_the_child_keeps_its_long_lived_objects_out_of_the_collector():
 
 
 def test_a_dynamic_protocol_runs_in_real_time_on_the_emulated_arm_rig(tmp_path):
-    """The packaged dynamic protocol's first trials on the wall clock, emulators in their own process
+    """The packaged dynamic protocol's first two trials on the wall clock, emulators in their own process
     (seed 0: on main before the child froze its heap, a 54 ms collection in the child stopped this run at
-    the second trial's go cue, 4 times in 5)."""
+    the second trial's go cue, 4 times in 5 here; how long that collection takes depends on the machine,
+    so the test above is the one that checks the cause)."""
     from hicdev.experiment.engine import run_protocol
 
     run = run_protocol(ROOT / "protocols" / "dynamic_reaching.toml", load_rig(ARM_RIG), lockstep=False, seed=0,
-                       out=tmp_path / "dyn.mcap", max_trials=3)
-    assert run.app.summary()["completed"] == 3
+                       out=tmp_path / "dyn.mcap", max_trials=2)
+    assert run.app.summary()["completed"] == 2
     assert not run.session.safety.stopped
 
 

@@ -90,7 +90,8 @@ class CiA402Drive(CanopenNode):
     deceleration for 1 and 5; 0x6085 is always written), in Copley's units
     (:mod:`hicdev.specs.copley_units`), and to 0x2102, the deceleration at which
     the drive's velocity loop stops the motor after a tracking error (0 there
-    would mean unlimited: the force limit).
+    would mean unlimited: the force limit), whatever ``quick_stop_option`` (a
+    tracking error brakes even where a quick stop would coast).
     """
 
     # Every object this driver touches and how: the EDS test checks these against the EDS,
@@ -359,7 +360,19 @@ class CiA402Drive(CanopenNode):
             self._cw_on_drive = None  # unconfirmed: the next write() sends it again (lean)
 
     def fault_reset(self) -> None:
-        """Rising edge of controlword bit 7; verified: the drive leaves FAULT for switch on disabled."""
+        """Rising edge of controlword bit 7; verified: the drive leaves FAULT for switch on disabled.
+
+        A drive still in FAULT REACTION ACTIVE (a Copley braking on its velocity loop after a tracking
+        error) ignores the controlword, the edge included (CiA 402): wait up to ``state_timeout`` for
+        FAULT first, and say so if it does not come."""
+        deadline = self.port.wall() + self.state_timeout
+        self.read_statusword()
+        while self._state == "FAULT REACTION ACTIVE":
+            if self.port.wall() > deadline:
+                raise DeviceError(f"{self.name}: fault reset: the drive is still in FAULT REACTION ACTIVE after "
+                                  f"{self.state_timeout:g} s (braking after a fault); reset it once it shows FAULT")
+            self.port.poll(0.002)
+            self.read_statusword()
         self._sdo_controlword(CW_DISABLE_VOLTAGE)  # bit 7 low first: the reset is its rising edge
         self._transition(CW_FAULT_RESET, ("SWITCH ON DISABLED",), "fault reset")
         self._controlword = CW_DISABLE_VOLTAGE

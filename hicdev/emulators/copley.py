@@ -270,20 +270,29 @@ class CopleyDriveNode(CanopenSlave):
         self._go(QUICK_STOP)
 
     def _fault(self, code: int) -> None:
-        if self._state in (FAULT, FAULT_REACTION):
+        if self._state == FAULT:
+            return
+        if self._state == FAULT_REACTION and (code == 0x8611 or self._motor != 3):
             return
         bit, reg, _ = FAULTS[code]
         self._latched |= bit
         self.emcy.fault_register |= reg | ERR_GENERIC
         self.emcy.update_register()
+        if self._state == FAULT_REACTION:  # another fault while the velocity loop brakes: motor off now
+            self.emcy.send(code)
+            self._go(FAULT)
+            return
         braking = code == 0x8611 and self._motor != 0 and abs(self.cart.velocity) >= STANDSTILL
         self._go(FAULT_REACTION)
         self.emcy.send(code)
         if braking:
             # CML (Amp.cpp, Amp::SetPositionErrorWindow): "A tracking error causes the amplifier to abort
             # any move in progress, and attempt to bring the motor to a stop using its velocity loop",
-            # at 0x2102 (CML_AmpStruct.h, VelLoopConfig::estopDec). Then FAULT, motor off: assumed (CiA 402
-            # transition 14 at the end of the fault reaction).
+            # at 0x2102 (CML_AmpStruct.h, VelLoopConfig::estopDec: "If a tracking error occurs, the velocity
+            # loop takes over control and drives to zero velocity using this deceleration value"; Amp.cpp
+            # adds "subject to the velocity loop acceleration and deceleration limits", 0x2100/0x2101, not
+            # modelled). Then FAULT, motor off: assumed (CiA 402 transition 14 at the end of the reaction).
+            # Meanwhile the controlword is ignored: a small 0x2102 is a long brake.
             self._stop_v, self._stop_settle = self.cart.velocity, 0.0
             self._motor = 3
             return
