@@ -8,9 +8,13 @@ force of the cycle before. This runs the packaged chapter-4 dynamic protocol, sh
 of --trials trials (20 perturbed, each angle once), on rigs/linear-axes-arm.toml: in lockstep (the
 reference), then in real time with the emulated board answering at once (``jr3_answer = "at_sync"``)
 and at its ticks (``"at_tick"``, ``jr3_tick_phase`` --phase: 0.2 puts nearly every answer after the
-window). Per run: trials completed, safety stops, late answers, the cart's velocity high-passed at
-30 Hz while the admittance is on (RMS), the largest velocity peak above 10 Hz, and x1's largest
-excursion within 0.3 s of each perturbation onset. Real time wants a quiet machine.
+window). Per run: trials completed, safety stops, late answers, the share of the JR3's force frames
+the controller took in after its answer window (0.7 period after the SYNC before them: the force of
+such a cycle is the one before), the cart's velocity high-passed at 30 Hz while the admittance is on
+(RMS), the largest velocity peak above 10 Hz, and x1's largest excursion within 0.3 s of each
+perturbation onset. Where the board's ticks fall against the SYNCs is in effect arbitrary per run
+(docs/real-time.md), so the share is what says how much older the force was. Real time wants a quiet
+machine.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import re
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -75,6 +80,17 @@ def figures(path: Path) -> dict:
                                                                    len(excursion))}
 
 
+def after_window(events: list[tuple[str, float]], window: float) -> float:
+    """Share of force frames taken in more than ``window`` s after the last SYNC sent before them."""
+    last, delays = None, []
+    for kind, t in events:
+        if kind == "sync":
+            last = t
+        elif last is not None:
+            delays.append(t - last)
+    return float(np.mean(np.array(delays) > window)) if delays else 0.0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=30)
@@ -87,10 +103,24 @@ def main() -> None:
         for name, answer, lockstep in (("lockstep", "at_sync", True), ("real time, at_sync", "at_sync", False),
                                        (f"real time, at_tick {args.phase}", "at_tick", False)):
             out = folder / f"{answer}-{lockstep}.mcap"
-            run = run_protocol(proto, rig(answer, args.phase), lockstep=lockstep, seed=args.seed, out=out)
+            taken: list[tuple[str, float]] = []  # ("sync" sent | "force" taken in, monotonic time)
+
+            def watch(sess, _seed, taken=taken):
+                port, jr3 = sess.rig.jr3_port, sess.rig.force
+                port.taps.append(lambda t, arb, data, rx: taken.append(("sync", time.monotonic()))
+                                 if arb == 0x080 and not rx else None)
+                # a handler runs when the controller takes the frame in (a tap may see it earlier)
+                port.subscribe(jr3.id_map.forces + sess.config.jr3.node_id,
+                               lambda msg: taken.append(("force", time.monotonic())))
+
+            run = run_protocol(proto, rig(answer, args.phase), lockstep=lockstep, seed=args.seed, out=out,
+                               on_session=None if lockstep else watch)
+            period = run.session.config.period
             fig = figures(out)
+            after = after_window(taken, 0.7 * period) if taken else 0.0
             hf, (m, s, n) = fig["hf_rms_mm_s"], fig["excursion_mm"]
             print(f"{name}: {fig['trials']} of {args.trials} trials, late answers {run.session.loop.stats.late_answers}, "
+                  f"force frames taken in after the window {100 * after:.1f} %, "
                   f"stops {fig['stops'] or 'none'}; HF (>30 Hz) velocity RMS v1 {hf[0]:.3f} / v2 {hf[1]:.3f} mm/s; "
                   f"largest peak above 10 Hz {fig['peak_hz']:.1f} Hz; perturbation excursion x1 {m:.2f} +- {s:.2f} mm "
                   f"(n = {n})", flush=True)
