@@ -367,6 +367,19 @@ def test_following_error_emcy_reaches_event_sink(wire):
     assert b.sdo.read(0x1001) & 0x01
 
 
+def _track_then_jump(b: "Bench", push: float = 0.0) -> None:
+    """Move with the cart so the drive tracks at 0.3 m/s for 20 cycles, let the hand push ``push`` N, then
+    stage a 50 mm jump: the position error passes 0x2120 at once (the set-point acts two SYNCs later)."""
+    b.node.cart.velocity = 0.3
+    x = b.drv.position
+    for _ in range(20):
+        x += 0.3e-3
+        b.drv.set_target(x)
+        b.cycle()
+    b.node.external_force = push
+    b.drv.set_target(x + 0.05)
+
+
 @pytest.mark.parametrize("decel", [10.0, 20.0])
 def test_a_tracking_error_brakes_on_the_velocity_loop_at_0x2102_then_faults(wire, decel):
     """CML: "A tracking error causes the amplifier to abort any move in progress, and attempt to bring the
@@ -376,13 +389,7 @@ def test_a_tracking_error_brakes_on_the_velocity_loop_at_0x2102_then_faults(wire
     b = Bench(wire, following_error_m=0.001, quick_stop_decel=decel)
     b.up()
     assert b.sdo.read(0x2102) == round(decel * 1e6 / 1000)  # 1 um counts
-    b.node.cart.velocity = 0.3
-    x = b.drv.position
-    for _ in range(20):  # move with the cart so the drive is tracking at 0.3 m/s
-        x += 0.3e-3
-        b.drv.set_target(x)
-        b.cycle()
-    b.drv.set_target(x + 0.05)  # a 50 mm jump: the position error passes 0x2120 at once
+    _track_then_jump(b)
     speeds, states = [], []
     for _ in range(60):
         b.cycle()
@@ -412,15 +419,8 @@ def test_a_tracking_error_against_a_steady_push_still_ends_in_fault(wire):
 
     b = Bench(wire, following_error_m=0.001, quick_stop_decel=20.0)
     b.up()
-    b.node.cart.velocity = 0.3
-    x = b.drv.position
-    for _ in range(20):
-        x += 0.3e-3
-        b.drv.set_target(x)
-        b.cycle()
-    b.node.external_force = 30.0  # N along the motion: creeps at 30 / kd, above STANDSTILL
-    assert 30.0 / b.node.kd > STANDSTILL
-    b.drv.set_target(x + 0.05)
+    assert 30.0 / b.node.kd > STANDSTILL  # a 30 N push along the motion creeps above STANDSTILL
+    _track_then_jump(b, push=30.0)
     reaction = 0
     for _ in range(400):
         b.cycle()
@@ -434,13 +434,7 @@ def test_a_tracking_error_against_a_steady_push_still_ends_in_fault(wire):
 def _braking_after_a_tracking_error(wire, **kw) -> "Bench":
     b = Bench(wire, following_error_m=0.001, quick_stop_decel=10.0, **kw)
     b.up()
-    b.node.cart.velocity = 0.3
-    x = b.drv.position
-    for _ in range(20):
-        x += 0.3e-3
-        b.drv.set_target(x)
-        b.cycle()
-    b.drv.set_target(x + 0.05)
+    _track_then_jump(b)
     for _ in range(5):
         b.cycle()
         if b.node.state == "FAULT REACTION ACTIVE":
@@ -478,13 +472,7 @@ def test_a_tracking_error_at_0x2102_zero_brakes_at_the_force_limit(wire):
     b = Bench(wire, following_error_m=0.001)
     b.up()
     b.sdo.write(0x2102, 0, 0)
-    b.node.cart.velocity = 0.3
-    x = b.drv.position
-    for _ in range(20):
-        x += 0.3e-3
-        b.drv.set_target(x)
-        b.cycle()
-    b.drv.set_target(x + 0.05)
+    _track_then_jump(b)
     braking = []
     while b.node.state != "FAULT" and len(braking) < 40:
         b.cycle()

@@ -208,13 +208,13 @@ class CiA402Drive(CanopenNode):
         window = min(0xFFFFFFFE, round(abs(self.following_error_m * self.counts_per_m)))
         self._write(0x2120, 0, window)
         self._write(0x6065, 0, window // 2)
-        decel = min(0xFFFFFFFF, to_drive("acceleration", self.quick_stop_decel, abs(self.counts_per_m)))
+        cpm = abs(self.counts_per_m)
+        decel = min(0xFFFFFFFF, to_drive("acceleration", self.quick_stop_decel, cpm))
         self._write(0x6085, 0, decel)
         if self.quick_stop_option in (1, 5):  # these ramp on the profile deceleration (CiA 402)
             self._write(0x6084, 0, decel)
         # CML (Amp.cpp, SetPositionErrorWindow; CML_AmpStruct.h, VelLoopConfig::estopDec): after a tracking
         # error the velocity loop stops the motor at 0x2102, where 0 is unlimited: the same ramp as a quick stop.
-        cpm = abs(self.counts_per_m)
         self._write(0x2102, 0, max(1, min(0x7FFFFFFF, to_drive("vloop_acceleration", self.quick_stop_decel, cpm))))
         if self.position_limits is not None:
             lo, hi = sorted(round(x * self.counts_per_m) for x in self.position_limits)

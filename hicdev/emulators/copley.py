@@ -270,10 +270,8 @@ class CopleyDriveNode(CanopenSlave):
         self._go(QUICK_STOP)
 
     def _fault(self, code: int) -> None:
-        if self._state == FAULT:
-            return
-        if self._state == FAULT_REACTION and (code == 0x8611 or self._motor != 3):
-            return
+        if self._state == FAULT or (self._state == FAULT_REACTION and code == 0x8611):
+            return  # FAULT REACTION lasts only while the velocity loop brakes after a tracking error
         bit, reg, _ = FAULTS[code]
         self._latched |= bit
         self.emcy.fault_register |= reg | ERR_GENERIC
